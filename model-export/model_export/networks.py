@@ -1,0 +1,215 @@
+"""The actor network of Fig. 2 (node/edge/ω encoders, RGCN⁺, RGCN, FF head, tanh decoder).
+
+The attribute names are the ONNX initializer names of the tensor contract (onnx/README.md): the TorchScript
+exporter names each initializer after its `state_dict` key, and the Rust runtimes look parameters up by those
+names, so renaming an attribute here is a contract change.
+
+Message passing is split in two steps so that a second (packed, edge-list) forward pass for training can reuse
+the parameters and the arithmetic unchanged:
+
+1. *aggregation*: per relation and target vehicle, the mean of the incoming messages, laid out `[..., R, V, K]`.
+   `dense_relation_mean` does this with fixed-shape adjacency matmuls (the export); a packed pass would do it
+   with a scatter-add over an edge list.
+2. *combination*: `RelationalConv.combine` applies the self/root weight and the per-relation weights to those
+   means. The linear map commutes with the mean, which is why mean (not max) aggregation was chosen.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model_export import contract
+
+
+def _uniform_(tensor: torch.Tensor, fan_in: int, gain: float) -> None:
+    """Fill `tensor` from U(-b, b) with b = gain·√(3 / fan_in): unit-variance inputs give variance gain²."""
+    bound = gain * math.sqrt(3.0 / fan_in)
+    with torch.no_grad():
+        tensor.uniform_(-bound, bound)
+
+
+def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:
+    """Variance-preserving weights for the following nonlinearity; small non-zero biases.
+
+    The biases are deliberately not zero: a zero bias would hide a runtime that forgets a bias term, or one that
+    lets the encoded features of padding slots / absent edges (ReLU(b), not 0) leak into a mean.
+    """
+    _uniform_(layer.weight, layer.in_features, gain)
+    assert layer.bias is not None
+    _uniform_(layer.bias, layer.in_features, 1.0 / math.sqrt(3.0))  # PyTorch's default ±1/√fan_in
+    return layer
+
+
+_RELU_GAIN = math.sqrt(2.0)
+
+
+def dense_relation_mean(
+    adjacency: torch.Tensor, inv_degree: torch.Tensor, node_values: torch.Tensor
+) -> torch.Tensor:
+    """Mean over incoming edges of each relation of the *source* vehicles' values, in dense form.
+
+    adjacency [B, R, N, N] (A[b, r, i, j] = 1 iff edge j → i), inv_degree [B, R, N, 1] (1 / max(deg, 1)),
+    node_values [B, N, K]  ->  [B, R, N, K] with out[b, r, i] = Σ_j A[b, r, i, j] · x[b, j] / max(deg, 1).
+
+    Absent edges have A = 0 and so contribute exactly nothing; a vehicle with no incoming edge of relation r
+    gets 0 (the clamp avoids 0/0), as the contract's `mean_r` requires.
+    """
+    return torch.matmul(adjacency, node_values.unsqueeze(1)) * inv_degree
+
+
+def dense_relation_edge_mean(
+    adjacency: torch.Tensor, inv_degree: torch.Tensor, edge_values: torch.Tensor
+) -> torch.Tensor:
+    """Mean over incoming edges of each relation of the *edge* embeddings, in dense form.
+
+    adjacency [B, R, N, N], inv_degree [B, R, N, 1], edge_values [B, N, N, K] (ẽ[b, i, j] of edge j → i)
+    ->  [B, R, N, K] with out[b, r, i] = Σ_j A[b, r, i, j] · ẽ[b, i, j] / max(deg, 1).
+
+    For a fixed target i this is the matrix product A[b, :, i, :] @ ẽ[b, i], so moving the target axis in
+    front makes it one batched MatMul (no Einsum, which not every runtime the export feeds supports well).
+    """
+    per_target = torch.matmul(adjacency.transpose(1, 2), edge_values)  # [B, N, R, K]
+    return per_target.transpose(1, 2) * inv_degree
+
+
+class RelationalConv(nn.Module):
+    """One relational graph convolution: `ReLU(W_self x_i + Σ_r W_r agg_{i,r} + b)`.
+
+    The name of the self weight differs between the two layers of the contract (`conv1.self_weight`,
+    `conv2.root_weight`), so it is a constructor argument; the parameter is registered under that name.
+    """
+
+    def __init__(self, in_features: int, message_features: int, out_features: int, relations: int,
+                 self_weight_name: str) -> None:
+        super().__init__()
+        self.in_features = in_features
+        self.message_features = message_features
+        self.out_features = out_features
+        self.relations = relations
+        self.self_weight_name = self_weight_name
+        self.register_parameter(self_weight_name, nn.Parameter(torch.empty(out_features, in_features)))
+        self.relation_weight = nn.Parameter(torch.empty(relations, out_features, message_features))
+        self.bias = nn.Parameter(torch.empty(out_features))
+        self.reset_parameters()
+
+    @property
+    def self_weight_param(self) -> nn.Parameter:
+        """The self/root weight, whatever it is called in the state_dict."""
+        return getattr(self, self.self_weight_name)
+
+    def reset_parameters(self) -> None:
+        """He-style init over the two summed terms (self and neighbours), so h keeps its scale per layer.
+
+        The self term and the relation terms each get half the variance budget. Per relation the fan-in is
+        the message width: a vehicle usually has only one or two non-empty relations, so dividing by all R
+        would shrink the neighbour signal to almost nothing.
+        """
+        half_gain = _RELU_GAIN / math.sqrt(2.0)
+        _uniform_(self.self_weight_param, self.in_features, half_gain)
+        _uniform_(self.relation_weight, self.message_features, half_gain)
+        _uniform_(self.bias, self.in_features, 1.0 / math.sqrt(3.0))
+
+    def combine(self, x: torch.Tensor, relation_means: torch.Tensor) -> torch.Tensor:
+        """x [..., V, in], relation_means [..., R, V, message] -> ReLU(W_self x + Σ_r W_r mean_r + b) [..., V, out].
+
+        The relation axis comes before the vehicle axis so that Σ_r W_r mean_r is R plain matrix products
+        against `relation_weight` (one batched MatMul, weight used as stored) and a sum over R: no reshape of
+        activations, hence no shape arithmetic in the exported graph.
+        """
+        per_relation = torch.matmul(relation_means, self.relation_weight.transpose(-1, -2))  # [..., R, V, out]
+        return F.relu(F.linear(x, self.self_weight_param) + per_relation.sum(dim=-3) + self.bias)
+
+
+class Actor(nn.Module):
+    """The deterministic actor: per-vehicle acceleration in [a_min, a_max], 0 for padding slots."""
+
+    def __init__(self, a_min: float = contract.A_MIN, a_max: float = contract.A_MAX,
+                 hidden: int = contract.HIDDEN, edge_hidden: int = contract.EDGE_HIDDEN,
+                 relations: int = contract.RELATIONS) -> None:
+        super().__init__()
+        if not a_min < a_max:
+            raise ValueError(f"need a_min < a_max, got a_min={a_min}, a_max={a_max}")
+        # Plain floats, not buffers: buffers would become extra ONNX initializers outside the contract;
+        # the bounds travel in the ONNX metadata instead.
+        self.a_min = float(a_min)
+        self.a_max = float(a_max)
+        self.hidden = hidden
+        self.edge_hidden = edge_hidden
+        self.relations = relations
+
+        self.node_encoder = _init_linear(nn.Linear(contract.NODE_FEATURES, hidden), _RELU_GAIN)
+        self.edge_encoder = _init_linear(nn.Linear(contract.EDGE_FEATURES, edge_hidden), _RELU_GAIN)
+        self.omega_encoder = _init_linear(nn.Linear(2, hidden), _RELU_GAIN)
+        self.conv1 = RelationalConv(hidden, hidden + edge_hidden, hidden, relations, "self_weight")
+        self.conv2 = RelationalConv(hidden, hidden, hidden, relations, "root_weight")
+        self.head = _init_linear(nn.Linear(2 * hidden, hidden), _RELU_GAIN)
+        # Gain ½ before tanh: the ReLU features share a large common component, so the seeded-init outputs
+        # get a seed-specific offset; a smaller gain keeps most of them off saturation, where tanh is steep
+        # and the golden comparison is sensitive to any runtime error.
+        self.decoder = _init_linear(nn.Linear(hidden, 1), 0.5)
+
+    @property
+    def action_mid(self) -> float:
+        return 0.5 * (self.a_max + self.a_min)
+
+    @property
+    def action_half_range(self) -> float:
+        return 0.5 * (self.a_max - self.a_min)
+
+    def _check_dense_shapes(self, node_features: torch.Tensor, node_mask: torch.Tensor,
+                            adjacency: torch.Tensor, edge_features: torch.Tensor, omega: torch.Tensor) -> None:
+        """Fail early on a layout mix-up (e.g. [B, N, N, R] adjacency) instead of broadcasting silently."""
+        batch, slots = node_features.shape[0], node_features.shape[1]
+        expected = {
+            "node_features": (batch, slots, contract.NODE_FEATURES),
+            "node_mask": (batch, slots),
+            "adjacency": (batch, self.relations, slots, slots),
+            "edge_features": (batch, slots, slots, contract.EDGE_FEATURES),
+            "omega": (batch, 1),
+        }
+        actual = {"node_features": node_features, "node_mask": node_mask, "adjacency": adjacency,
+                  "edge_features": edge_features, "omega": omega}
+        for name, shape in expected.items():
+            if tuple(actual[name].shape) != shape:
+                raise ValueError(f"{name}: expected shape {list(shape)}, got {list(actual[name].shape)}")
+
+    def forward_dense(self, node_features: torch.Tensor, node_mask: torch.Tensor, adjacency: torch.Tensor,
+                      edge_features: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """The contract's fixed-shape formulation (what `pareto.onnx` computes).
+
+        node_features [B, N, 4], node_mask [B, N], adjacency [B, R, N, N], edge_features [B, N, N, 2],
+        omega [B, 1]  ->  acceleration [B, N].
+
+        Padding slots and absent edges still get encoded (to ReLU(bias), not 0), but every path from them to a
+        real vehicle goes through an adjacency entry that is 0, and the final mask zeroes the padding outputs.
+        """
+        if not torch.jit.is_tracing():
+            self._check_dense_shapes(node_features, node_mask, adjacency, edge_features, omega)
+
+        degree = adjacency.sum(dim=-1, keepdim=True)  # [B, R, N, 1]: incoming edges of relation r at target i
+        inv_degree = degree.clamp(min=1.0).reciprocal()
+
+        nodes = F.relu(self.node_encoder(node_features))  # [B, N, H]
+        edges = F.relu(self.edge_encoder(edge_features))  # [B, N, N, E]
+        omega_pair = torch.cat([omega, 1.0 - omega], dim=-1)  # [B, 2]
+        omega_code = F.relu(self.omega_encoder(omega_pair))  # [B, H]
+
+        messages1 = torch.cat(
+            [dense_relation_mean(adjacency, inv_degree, nodes),
+             dense_relation_edge_mean(adjacency, inv_degree, edges)],
+            dim=-1,
+        )  # [B, R, N, H + E]: first H columns act on mean n_j, last E on mean ẽ_ij (contract order)
+        h1 = self.conv1.combine(nodes, messages1)
+        h2 = self.conv2.combine(h1, dense_relation_mean(adjacency, inv_degree, h1))
+
+        z = F.relu(self.head(torch.cat([h2, omega_code.unsqueeze(1).expand_as(h2)], dim=-1)))
+        pre_tanh = self.decoder(z).squeeze(-1)  # [B, N]
+        acceleration = self.action_mid + self.action_half_range * torch.tanh(pre_tanh)
+        return acceleration * node_mask
+
+    # The export traces `forward`; a packed training pass will be a separate method beside forward_dense.
+    forward = forward_dense

@@ -1,0 +1,30 @@
+"""Shared fixtures: a seeded actor and helpers to run it on `Scene`s."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model_export import contract
+from model_export.networks import Actor
+from model_export.scenes import Scene
+
+
+@pytest.fixture
+def actor() -> Actor:
+    torch.manual_seed(0)
+    return Actor().eval()
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)
+
+
+def run_actor(actor: Actor, scene: Scene) -> np.ndarray:
+    """The actor's [N] output on one scene (batch axis dropped)."""
+    feeds = scene.inputs()
+    with torch.no_grad():
+        out = actor(*(torch.from_numpy(feeds[name]) for name in contract.INPUT_NAMES))
+    return out[0].numpy()

@@ -1,0 +1,138 @@
+"""The export command end to end: contract checks on the written ONNX, parity, metadata, atomic writes."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import numpy_helper
+
+from model_export import contract, export
+from model_export.networks import Actor
+from model_export.scenes import random_scene
+
+
+def _export(tmp: Path, *extra: str) -> Path:
+    out = tmp / "pareto.onnx"
+    code = export.main(["--out", str(out), "--golden-scenes", str(tmp / "absent.json"),
+                        "--golden-out", str(tmp / "outputs.json"), *extra])
+    assert code == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _export(tmp_path_factory.mktemp("export"), "--seed", "3")
+
+
+def test_writes_only_the_model(exported: Path) -> None:
+    # No temp files left behind, and no golden outputs without golden scenes.
+    assert sorted(p.name for p in exported.parent.iterdir()) == ["pareto.onnx"]
+
+
+def test_missing_scenes_prints_a_note(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _export(tmp_path)
+    assert "not found; golden outputs not written" in capsys.readouterr().out
+
+
+def test_graph_interface(exported: Path) -> None:
+    model = onnx.load(exported)
+    assert [i.name for i in model.graph.input] == list(contract.INPUT_NAMES)
+    for info in model.graph.input:
+        dims = tuple(d.dim_value for d in info.type.tensor_type.shape.dim)
+        assert dims == contract.INPUT_SHAPES[info.name]
+    assert [o.name for o in model.graph.output] == [contract.OUTPUT_NAME]
+    assert {o.domain: o.version for o in model.opset_import}[""] == contract.OPSET
+
+
+def test_initializers_carry_the_state_dict(exported: Path) -> None:
+    model = onnx.load(exported)
+    initializers = {init.name: numpy_helper.to_array(init) for init in model.graph.initializer}
+    assert {name: array.shape for name, array in initializers.items()} == contract.PARAMETER_SHAPES
+    torch.manual_seed(3)
+    state_dict = Actor().state_dict()
+    for name, array in initializers.items():
+        np.testing.assert_array_equal(array, state_dict[name].numpy(), err_msg=name)
+
+
+def test_no_scatter_or_nonzero(exported: Path) -> None:
+    ops = export.op_types(onnx.load(exported))
+    assert not [op for op in ops if op.startswith("Scatter") or op == "NonZero"]
+
+
+def test_metadata(exported: Path) -> None:
+    props = {p.key: p.value for p in onnx.load(exported).metadata_props}
+    assert props == {
+        "rsu.contract_version": "1", "rsu.n_max": "32", "rsu.relations": "8",
+        "rsu.a_min": "-5.0", "rsu.a_max": "5.0", "rsu.seed": "3", "rsu.source": "seeded-init",
+    }
+
+
+def test_onnxruntime_matches_torch(exported: Path) -> None:
+    torch.manual_seed(3)
+    actor = Actor().eval()
+    rng = np.random.default_rng(99)
+    scenes = [random_scene(rng, f"r{i}", edge_probability=p) for i, p in enumerate(np.linspace(0.0, 0.6, 12))]
+    report = export.compare_backends(actor, exported.read_bytes(), scenes)
+    assert report.max_abs_diff <= export.TOLERANCE
+    assert set(report.ort_outputs) == set(report.torch_outputs) == {s.name for s in scenes}
+
+
+def test_export_is_reproducible(exported: Path, tmp_path: Path) -> None:
+    again = _export(tmp_path, "--seed", "3")
+    assert hashlib.sha256(again.read_bytes()).digest() == hashlib.sha256(exported.read_bytes()).digest()
+
+
+def test_checkpoint_source_and_bounds(tmp_path: Path) -> None:
+    torch.manual_seed(11)
+    trained = Actor()
+    checkpoint = tmp_path / "actor.pt"
+    torch.save(trained.state_dict(), checkpoint)
+    out = _export(tmp_path, "--checkpoint", str(checkpoint), "--a-min", "-3", "--a-max", "2.5")
+    model = onnx.load(out)
+    props = {p.key: p.value for p in model.metadata_props}
+    assert props["rsu.source"] == str(checkpoint)
+    assert (props["rsu.a_min"], props["rsu.a_max"]) == ("-3.0", "2.5")
+    weight = next(i for i in model.graph.initializer if i.name == "conv1.relation_weight")
+    np.testing.assert_array_equal(numpy_helper.to_array(weight), trained.conv1.relation_weight.detach().numpy())
+
+
+def test_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    checkpoint = tmp_path / "wrong.pt"
+    torch.save({"node_encoder.weight": torch.zeros(64, 4)}, checkpoint)
+    with pytest.raises(SystemExit, match="does not fit the actor") as caught:
+        _export(tmp_path, "--checkpoint", str(checkpoint))
+    assert "Missing key" in str(caught.value)
+    assert not (tmp_path / "pareto.onnx").exists()
+
+
+def test_atomic_write_replaces_whole_file_or_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    target = tmp_path / "sub" / "file.bin"
+    export.atomic_write_bytes(target, b"old")
+    assert target.read_bytes() == b"old" and (target.stat().st_mode & 0o777) == 0o644
+
+    def failing_replace(src: str, dst: str) -> None:
+        raise OSError("simulated crash before rename")
+
+    monkeypatch.setattr(os, "replace", failing_replace)
+    with pytest.raises(OSError, match="simulated"):
+        export.atomic_write_bytes(target, b"new")
+    assert target.read_bytes() == b"old"
+    assert [p.name for p in target.parent.iterdir()] == ["file.bin"]  # temp file cleaned up
+
+
+def test_verify_model_names_a_missing_initializer(exported: Path) -> None:
+    model = onnx.load(exported)
+    torch.manual_seed(3)
+    actor = Actor().eval()
+    export.verify_model(model, actor)  # the real export passes
+    for init in model.graph.initializer:
+        if init.name == "head.bias":
+            init.name = "head.b"
+    with pytest.raises(export.ExportError, match="initializer head.bias is missing"):
+        export.verify_model(model, actor)

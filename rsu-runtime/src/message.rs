@@ -1,0 +1,465 @@
+//! V2X wire messages: typed, versioned, postcard-encoded, COBS-framed on byte links.
+//!
+//! The wire layer is kept apart from the logic (as smoltcp does): [`Frame`] is what crosses the radio, and
+//! [`decode_frame`] turns bytes into a validated [`Message`] or a typed [`DecodeError`]. Nothing in here
+//! allocates; encoding writes into a caller buffer.
+//!
+//! Coordinates are in the intersection frame: metres, origin at the junction centre, x east, y north.
+//! Headings are mathematical: radians from +x, counter-clockwise (SUMO's navigational degrees are converted
+//! by the sender, see `heading_from_navigational_deg`).
+
+use postcard::experimental::max_size::MaxSize;
+use serde::{Deserialize, Serialize};
+
+/// Version of the wire format. A frame of another version is rejected with [`DecodeError::Version`].
+pub const WIRE_VERSION: u8 = 1;
+
+/// Largest encoded frame, before COBS stuffing.
+pub const MAX_FRAME_LEN: usize = Frame::POSTCARD_MAX_SIZE;
+
+/// Largest COBS-stuffed frame including its 0x00 delimiter.
+pub const MAX_COBS_FRAME_LEN: usize = MAX_FRAME_LEN + MAX_FRAME_LEN / 254 + 2;
+
+/// Largest plausible position along a path, m. Paths are at most a few hundred metres.
+pub const MAX_PATH_POSITION_M: f32 = 1000.0;
+/// Largest plausible coordinate magnitude in the intersection frame, m.
+pub const MAX_COORDINATE_M: f32 = 5000.0;
+/// Largest plausible speed, m/s (180 km/h).
+pub const MAX_SPEED_MPS: f32 = 50.0;
+/// Largest plausible measured acceleration magnitude, m/s².
+pub const MAX_ACCEL_MPS2: f32 = 15.0;
+
+/// Powertrain of a vehicle: only petrol vehicles emit CO₂.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Powertrain {
+    /// Internal combustion (petrol); `k = 0` in the node features.
+    Petrol,
+    /// Battery electric; `k = 1` in the node features.
+    Electric,
+}
+
+/// What a vehicle tells the RSU every 100 ms.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq)]
+pub struct VehicleReport {
+    /// Vehicle identifier, unique among vehicles near the junction.
+    pub vehicle_id: u32,
+    /// Sender's time of the measurement, ms.
+    pub timestamp_ms: u64,
+    /// Movement (path) through the junction, an index into the intersection map.
+    pub path: u8,
+    /// Position of the front bumper along the path from the path's start, m.
+    pub position_m: f32,
+    /// Front-bumper x in the intersection frame, m.
+    pub x_m: f32,
+    /// Front-bumper y in the intersection frame, m.
+    pub y_m: f32,
+    /// Heading, radians from +x counter-clockwise.
+    pub heading_rad: f32,
+    /// Speed, m/s (not negative).
+    pub speed_mps: f32,
+    /// Measured longitudinal acceleration, m/s².
+    pub accel_mps2: f32,
+    /// Petrol or electric.
+    pub powertrain: Powertrain,
+}
+
+/// Why the RSU tells a vehicle to plan on its own.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LocalPlanningReason {
+    /// The proposed manoeuvre failed the safety shield (conflict zone or headway).
+    ShieldRejected,
+    /// The policy's output was NaN or infinite.
+    InvalidPolicyOutput,
+    /// More vehicles reported than the RSU controls; this one is farther from the junction.
+    OverCapacity,
+    /// The report could not be used (unknown path, implausible values).
+    InvalidReport,
+}
+
+/// What the RSU tells one vehicle.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq)]
+pub enum AdvisoryKind {
+    /// Follow this longitudinal acceleration until the validity runs out.
+    Accelerate {
+        /// Acceleration, m/s², inside the policy's `[a_min, a_max]`.
+        accel_mps2: f32,
+        /// How long the advice stays valid, ms; after that the vehicle falls back to local planning.
+        valid_for_ms: u16,
+    },
+    /// Do not follow the RSU; plan locally.
+    UseLocalPlanning(LocalPlanningReason),
+}
+
+/// An advisory to one vehicle.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq)]
+pub struct Advisory {
+    /// Addressed vehicle.
+    pub vehicle_id: u32,
+    /// RSU time of the decision, ms.
+    pub timestamp_ms: u64,
+    /// The advice.
+    pub kind: AdvisoryKind,
+}
+
+/// What the traffic operator can tell the RSU.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq)]
+pub enum OperatorCommand {
+    /// Set the trade-off weight ω ∈ [0, 1] (1 = efficiency, 0 = emissions).
+    SetOmega(f32),
+    /// Deploy one of the RSU's configured policies (a Pareto policy chosen offline), by index.
+    SelectPolicy(u8),
+}
+
+/// Every message that crosses a link.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq)]
+pub enum Message {
+    /// Vehicle → RSU.
+    Report(VehicleReport),
+    /// RSU → vehicle.
+    Advisory(Advisory),
+    /// Operator → RSU.
+    Operator(OperatorCommand),
+}
+
+/// The versioned envelope.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq)]
+pub struct Frame {
+    /// Always [`WIRE_VERSION`] when sent by this crate.
+    pub version: u8,
+    /// The payload.
+    pub message: Message,
+}
+
+/// A field of a message that failed validation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Field {
+    /// `VehicleReport::position_m`
+    Position,
+    /// `VehicleReport::x_m` or `y_m`
+    Coordinates,
+    /// `VehicleReport::heading_rad`
+    Heading,
+    /// `VehicleReport::speed_mps`
+    Speed,
+    /// `VehicleReport::accel_mps2`
+    Acceleration,
+    /// `Advisory` acceleration
+    AdvisedAcceleration,
+    /// `OperatorCommand::SetOmega`
+    Omega,
+}
+
+/// Why a frame was rejected.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DecodeError {
+    /// The bytes are not a postcard `Frame` (truncated, garbage, unknown variant).
+    Malformed,
+    /// COBS framing is broken.
+    Framing,
+    /// A well-formed frame of an unsupported wire version.
+    Version {
+        /// The version the frame carried.
+        found: u8,
+    },
+    /// A field is NaN, infinite or out of its plausible range.
+    InvalidField(Field),
+    /// A frame longer than [`MAX_COBS_FRAME_LEN`].
+    TooLong,
+}
+
+impl core::fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            DecodeError::Malformed => write!(f, "malformed frame (not a postcard-encoded Frame)"),
+            DecodeError::Framing => write!(f, "broken COBS framing"),
+            DecodeError::Version { found } => {
+                write!(f, "unsupported wire version {found} (this RSU speaks {WIRE_VERSION})")
+            }
+            DecodeError::InvalidField(field) => write!(f, "invalid field {field:?}: NaN, infinite or out of range"),
+            DecodeError::TooLong => write!(f, "frame longer than {MAX_COBS_FRAME_LEN} bytes"),
+        }
+    }
+}
+
+#[cfg(feature = "std")]
+impl std::error::Error for DecodeError {}
+
+fn in_range(value: f32, lo: f32, hi: f32) -> bool {
+    // NaN fails both comparisons, infinities fail one.
+    value >= lo && value <= hi
+}
+
+impl VehicleReport {
+    /// Checks every float field for finiteness and plausibility.
+    pub fn validate(&self) -> Result<(), Field> {
+        if !in_range(self.position_m, -MAX_PATH_POSITION_M, MAX_PATH_POSITION_M) {
+            return Err(Field::Position);
+        }
+        if !in_range(self.x_m, -MAX_COORDINATE_M, MAX_COORDINATE_M)
+            || !in_range(self.y_m, -MAX_COORDINATE_M, MAX_COORDINATE_M)
+        {
+            return Err(Field::Coordinates);
+        }
+        // Any finite heading is accepted (it is wrapped); absurd magnitudes are not.
+        if !in_range(self.heading_rad, -100.0, 100.0) {
+            return Err(Field::Heading);
+        }
+        if !in_range(self.speed_mps, 0.0, MAX_SPEED_MPS) {
+            return Err(Field::Speed);
+        }
+        if !in_range(self.accel_mps2, -MAX_ACCEL_MPS2, MAX_ACCEL_MPS2) {
+            return Err(Field::Acceleration);
+        }
+        Ok(())
+    }
+}
+
+impl Message {
+    /// Checks the payload's fields.
+    pub fn validate(&self) -> Result<(), Field> {
+        match self {
+            Message::Report(report) => report.validate(),
+            Message::Advisory(advisory) => match advisory.kind {
+                AdvisoryKind::Accelerate { accel_mps2, .. } if !accel_mps2.is_finite() => {
+                    Err(Field::AdvisedAcceleration)
+                }
+                _ => Ok(()),
+            },
+            Message::Operator(OperatorCommand::SetOmega(omega)) if !in_range(*omega, 0.0, 1.0) => Err(Field::Omega),
+            Message::Operator(_) => Ok(()),
+        }
+    }
+}
+
+/// Decodes one un-stuffed frame (postcard bytes) and validates it.
+pub fn decode_frame(bytes: &[u8]) -> Result<Message, DecodeError> {
+    // The version is the first byte (a u8 is one raw byte in postcard); checking it first gives a
+    // version error rather than "malformed" for frames of a future layout.
+    match bytes.first() {
+        None => return Err(DecodeError::Malformed),
+        Some(&version) if version != WIRE_VERSION => return Err(DecodeError::Version { found: version }),
+        Some(_) => {}
+    }
+    let (frame, rest): (Frame, &[u8]) = postcard::take_from_bytes(bytes).map_err(|_| DecodeError::Malformed)?;
+    if !rest.is_empty() {
+        return Err(DecodeError::Malformed);
+    }
+    frame.message.validate().map_err(DecodeError::InvalidField)?;
+    Ok(frame.message)
+}
+
+/// Decodes one COBS-stuffed frame in place (with or without its trailing 0x00).
+pub fn decode_cobs_frame(stuffed: &mut [u8]) -> Result<Message, DecodeError> {
+    if stuffed.len() > MAX_COBS_FRAME_LEN {
+        return Err(DecodeError::TooLong);
+    }
+    let len = cobs::decode_in_place(stuffed).map_err(|_| DecodeError::Framing)?;
+    decode_frame(&stuffed[..len])
+}
+
+/// Encodes `message` as a COBS frame terminated by 0x00 into `buf`, returning the used part.
+pub fn encode_cobs_frame<'a>(message: &Message, buf: &'a mut [u8]) -> Result<&'a mut [u8], EncodeError> {
+    let frame = Frame { version: WIRE_VERSION, message: *message };
+    postcard::to_slice_cobs(&frame, buf).map_err(|_| EncodeError::BufferTooSmall)
+}
+
+/// Encoding failed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EncodeError {
+    /// The output buffer cannot hold the frame; [`MAX_COBS_FRAME_LEN`] always suffices.
+    BufferTooSmall,
+}
+
+/// Splits a byte stream into COBS frames at 0x00 delimiters, in a fixed buffer.
+///
+/// Bytes of a frame longer than the buffer are dropped up to the next delimiter and reported once as
+/// [`DecodeError::TooLong`], so one oversized frame cannot wedge the link.
+#[derive(Debug)]
+pub struct FrameAccumulator<const B: usize> {
+    buf: [u8; B],
+    len: usize,
+    overflowed: bool,
+}
+
+impl<const B: usize> Default for FrameAccumulator<B> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl<const B: usize> FrameAccumulator<B> {
+    /// An empty accumulator.
+    pub const fn new() -> Self {
+        Self { buf: [0; B], len: 0, overflowed: false }
+    }
+
+    /// Feeds bytes; calls `on_frame` with each complete frame's decode result.
+    pub fn feed(&mut self, mut bytes: &[u8], mut on_frame: impl FnMut(Result<Message, DecodeError>)) {
+        while let Some((&byte, rest)) = bytes.split_first() {
+            bytes = rest;
+            if byte == 0 {
+                if self.overflowed {
+                    on_frame(Err(DecodeError::TooLong));
+                } else if self.len > 0 {
+                    on_frame(decode_cobs_frame(&mut self.buf[..self.len]));
+                }
+                self.len = 0;
+                self.overflowed = false;
+            } else if self.len < B {
+                self.buf[self.len] = byte;
+                self.len += 1;
+            } else {
+                self.overflowed = true;
+            }
+        }
+    }
+}
+
+/// Converts SUMO's navigational angle (degrees, 0 = north, clockwise) to a mathematical heading
+/// (radians from +x, counter-clockwise), wrapped to (−π, π].
+pub fn heading_from_navigational_deg(angle_deg: f32) -> f32 {
+    wrap_angle((90.0 - angle_deg) * (core::f32::consts::PI / 180.0))
+}
+
+/// Wraps an angle to (−π, π].
+pub fn wrap_angle(angle: f32) -> f32 {
+    use core::f32::consts::PI;
+    if !angle.is_finite() {
+        return 0.0;
+    }
+    let two_pi = 2.0 * PI;
+    let mut a = libm::fmodf(angle, two_pi);
+    if a <= -PI {
+        a += two_pi;
+    } else if a > PI {
+        a -= two_pi;
+    }
+    a
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report() -> VehicleReport {
+        VehicleReport {
+            vehicle_id: 7,
+            timestamp_ms: 1234,
+            path: 4,
+            position_m: 80.5,
+            x_m: 1.6,
+            y_m: -20.0,
+            heading_rad: core::f32::consts::FRAC_PI_2,
+            speed_mps: 10.0,
+            accel_mps2: -1.0,
+            powertrain: Powertrain::Electric,
+        }
+    }
+
+    #[test]
+    fn report_round_trips_through_cobs() {
+        let mut buf = [0u8; MAX_COBS_FRAME_LEN];
+        let msg = Message::Report(report());
+        let encoded = encode_cobs_frame(&msg, &mut buf).unwrap();
+        assert_eq!(*encoded.last().unwrap(), 0);
+        assert!(!encoded[..encoded.len() - 1].contains(&0));
+        let mut copy = [0u8; MAX_COBS_FRAME_LEN];
+        copy[..encoded.len()].copy_from_slice(encoded);
+        assert_eq!(decode_cobs_frame(&mut copy[..encoded.len()]).unwrap(), msg);
+    }
+
+    #[test]
+    fn wrong_version_is_a_typed_error() {
+        let frame = Frame { version: 9, message: Message::Operator(OperatorCommand::SelectPolicy(1)) };
+        let mut buf = [0u8; 64];
+        let bytes = postcard::to_slice(&frame, &mut buf).unwrap();
+        assert_eq!(decode_frame(bytes), Err(DecodeError::Version { found: 9 }));
+    }
+
+    #[test]
+    fn truncated_and_trailing_bytes_are_malformed() {
+        let frame = Frame { version: WIRE_VERSION, message: Message::Report(report()) };
+        let mut buf = [0u8; 128];
+        let bytes = postcard::to_slice(&frame, &mut buf).unwrap();
+        let n = bytes.len();
+        for cut in 0..n {
+            assert!(decode_frame(&bytes[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut longer = [0u8; 129];
+        longer[..n].copy_from_slice(&buf[..n]);
+        assert_eq!(decode_frame(&longer[..n + 1]), Err(DecodeError::Malformed));
+    }
+
+    #[test]
+    fn invalid_fields_are_named() {
+        let cases: [(fn(&mut VehicleReport), Field); 5] = [
+            (|r| r.speed_mps = f32::NAN, Field::Speed),
+            (|r| r.speed_mps = -1.0, Field::Speed),
+            (|r| r.position_m = f32::INFINITY, Field::Position),
+            (|r| r.x_m = 1e9, Field::Coordinates),
+            (|r| r.accel_mps2 = f32::NEG_INFINITY, Field::Acceleration),
+        ];
+        for (mutate, field) in cases {
+            let mut r = report();
+            mutate(&mut r);
+            let frame = Frame { version: WIRE_VERSION, message: Message::Report(r) };
+            let mut buf = [0u8; 128];
+            let bytes = postcard::to_slice(&frame, &mut buf).unwrap();
+            assert_eq!(decode_frame(bytes), Err(DecodeError::InvalidField(field)));
+        }
+        let omega = Frame { version: WIRE_VERSION, message: Message::Operator(OperatorCommand::SetOmega(1.5)) };
+        let mut buf = [0u8; 32];
+        let bytes = postcard::to_slice(&omega, &mut buf).unwrap();
+        assert_eq!(decode_frame(bytes), Err(DecodeError::InvalidField(Field::Omega)));
+    }
+
+    #[test]
+    fn accumulator_splits_frames_and_survives_garbage() {
+        let mut stream = [0u8; 3 * MAX_COBS_FRAME_LEN + 8];
+        let mut at = 0;
+        for msg in [Message::Report(report()), Message::Operator(OperatorCommand::SetOmega(0.25))] {
+            let mut buf = [0u8; MAX_COBS_FRAME_LEN];
+            let enc = encode_cobs_frame(&msg, &mut buf).unwrap();
+            stream[at..at + enc.len()].copy_from_slice(enc);
+            at += enc.len();
+        }
+        // Garbage frame, then the stream again in tiny chunks.
+        stream[at..at + 4].copy_from_slice(&[0x13, 0x37, 0x42, 0x00]);
+        at += 4;
+        let mut acc = FrameAccumulator::<MAX_COBS_FRAME_LEN>::new();
+        let mut ok = 0;
+        let mut err = 0;
+        for chunk in stream[..at].chunks(3) {
+            acc.feed(chunk, |r| if r.is_ok() { ok += 1 } else { err += 1 });
+        }
+        assert_eq!((ok, err), (2, 1));
+    }
+
+    #[test]
+    fn oversized_frame_is_reported_once() {
+        let mut acc = FrameAccumulator::<16>::new();
+        let mut results = [None; 4];
+        let mut n = 0;
+        let long = [0x55u8; 40];
+        acc.feed(&long, |r| {
+            results[n] = Some(r);
+            n += 1
+        });
+        acc.feed(&[0], |r| {
+            results[n] = Some(r);
+            n += 1
+        });
+        assert_eq!(n, 1);
+        assert_eq!(results[0], Some(Err(DecodeError::TooLong)));
+    }
+
+    #[test]
+    fn navigational_angles_convert() {
+        use core::f32::consts::{FRAC_PI_2, PI};
+        assert!((heading_from_navigational_deg(0.0) - FRAC_PI_2).abs() < 1e-6); // north
+        assert!(heading_from_navigational_deg(90.0).abs() < 1e-6); // east
+        assert!((heading_from_navigational_deg(180.0) + FRAC_PI_2).abs() < 1e-6); // south
+        assert!((heading_from_navigational_deg(270.0).abs() - PI).abs() < 1e-6); // west
+        assert_eq!(wrap_angle(f32::NAN), 0.0);
+    }
+}
