@@ -206,10 +206,24 @@ class Actor(nn.Module):
         h1 = self.conv1.combine(nodes, messages1)
         h2 = self.conv2.combine(h1, dense_relation_mean(adjacency, inv_degree, h1))
 
-        z = F.relu(self.head(torch.cat([h2, omega_code.unsqueeze(1).expand_as(h2)], dim=-1)))
+        z = F.relu(self.head_on_vehicles(h2, omega_code))
         pre_tanh = self.decoder(z).squeeze(-1)  # [B, N]
         acceleration = self.action_mid + self.action_half_range * torch.tanh(pre_tanh)
         return acceleration * node_mask
+
+    def head_on_vehicles(self, h2: torch.Tensor, omega_code: torch.Tensor) -> torch.Tensor:
+        """FF layer on [h2_i ‖ o] without materialising the concatenation: W_z[:, :H] h2_i + (W_z[:, H:] o + b_z).
+
+        The ω half is the same for every vehicle, so it is computed once and broadcast (the native runtime
+        does the same). Equal to `self.head(cat([h2, o.expand(...)]))`, but exports without Expand + Concat
+        before a MatMul, which tract 0.23.10's optimiser mis-handles ("Trying to substitute a 32,64 by 1,64").
+        h2 [B, N, H], omega_code [B, H] -> [B, N, H] (before the ReLU).
+        """
+        hidden = h2.shape[-1]
+        weight = self.head.weight  # [H, 2H]
+        vehicle_part = torch.matmul(h2, weight[:, :hidden].transpose(0, 1))  # [B, N, H]
+        omega_part = torch.matmul(omega_code, weight[:, hidden:].transpose(0, 1)) + self.head.bias  # [B, H]
+        return vehicle_part + omega_part.unsqueeze(1)
 
     # The export traces `forward`; a packed training pass will be a separate method beside forward_dense.
     forward = forward_dense

@@ -148,3 +148,17 @@ def test_layout_mix_up_is_rejected(actor: Actor) -> None:
     feeds["adjacency"] = torch.zeros(1, contract.N_MAX, contract.N_MAX, contract.RELATIONS)
     with pytest.raises(ValueError, match="adjacency: expected shape"):
         actor(*(feeds[name] for name in contract.INPUT_NAMES))
+
+
+def test_split_head_equals_the_linear_on_the_concatenation() -> None:
+    """The export-friendly head is the FF layer of Fig. 2 on [h2 ‖ o], just without the Concat."""
+    import torch
+
+    from model_export.networks import Actor
+
+    torch.manual_seed(3)
+    actor = Actor()
+    h2 = torch.randn(2, 5, 64)
+    omega_code = torch.randn(2, 64)
+    expected = actor.head(torch.cat([h2, omega_code.unsqueeze(1).expand_as(h2)], dim=-1))
+    torch.testing.assert_close(actor.head_on_vehicles(h2, omega_code), expected, rtol=1e-5, atol=1e-5)
