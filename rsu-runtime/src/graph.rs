@@ -373,7 +373,7 @@ mod tests {
         assert_eq!(g.edges().len(), 2, "crossing both ways");
         // Edge b → a (target a, heading +y): Δ = (25.6, 18.8); along = 18.8, across = −25.6.
         let e_ba = g.edges().iter().find(|e| e.target == 0).unwrap();
-        assert_eq!(e_ba.relation, Relation(4 + 1 * 2)); // crossing, source electric, target petrol = ep
+        assert_eq!(e_ba.relation, Relation(4 + 2)); // crossing, source electric, target petrol = ep
         let d2 = (18.8f32 / 2.5).powi(2) + 25.6f32.powi(2);
         assert!((e_ba.features[0] - 1.0 / (d2 + 0.01).sqrt()).abs() < 1e-6);
         // Bearing: atan2(18.8, 25.6) − π/2 = −0.6333 rad.

@@ -304,7 +304,10 @@ impl MapBuilder {
     pub fn add_path(&mut self, path: PathGeometry) -> Result<u8, MapError> {
         let id = self.paths.len() as u8;
         let finite = path.points.iter().all(|p| p[0].is_finite() && p[1].is_finite());
-        if path.points.len() < 2 || !finite || path.entry_point > path.exit_point || path.exit_point >= path.points.len()
+        if path.points.len() < 2
+            || !finite
+            || path.entry_point > path.exit_point
+            || path.exit_point >= path.points.len()
         {
             return Err(MapError::Polyline(id));
         }

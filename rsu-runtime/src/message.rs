@@ -392,7 +392,8 @@ mod tests {
 
     #[test]
     fn invalid_fields_are_named() {
-        let cases: [(fn(&mut VehicleReport), Field); 5] = [
+        type Mutation = fn(&mut VehicleReport);
+        let cases: [(Mutation, Field); 5] = [
             (|r| r.speed_mps = f32::NAN, Field::Speed),
             (|r| r.speed_mps = -1.0, Field::Speed),
             (|r| r.position_m = f32::INFINITY, Field::Position),

@@ -218,9 +218,9 @@ mod tests {
         let map = IntersectionMap::paper();
         let mut g: Graph<8, 56> = Graph::new();
         let vs = [
-            vehicle(1, 1, 90.0, [1.6, -17.2], 1.57, Powertrain::Petrol),
-            vehicle(2, 4, 80.0, [27.2, 1.6], 3.14, Powertrain::Electric),
-            vehicle(3, 1, 70.0, [1.6, -37.2], 1.57, Powertrain::Electric),
+            vehicle(1, 1, 90.0, [1.6, -17.2], core::f32::consts::FRAC_PI_2, Powertrain::Petrol),
+            vehicle(2, 4, 80.0, [27.2, 1.6], core::f32::consts::PI, Powertrain::Electric),
+            vehicle(3, 1, 70.0, [1.6, -37.2], core::f32::consts::FRAC_PI_2, Powertrain::Electric),
         ];
         g.build(&map, &vs, 0.2).unwrap();
         let mut actor = NativeActor::<8>::new(w.view());
@@ -235,8 +235,8 @@ mod tests {
         // A vehicle with no edges depends only on its own features and ω.
         let w = weights();
         let map = IntersectionMap::paper();
-        let alone = vehicle(1, 1, 150.0, [1.6, 40.0], 1.57, Powertrain::Petrol);
-        let other = vehicle(2, 4, 80.0, [27.2, 1.6], 3.14, Powertrain::Electric);
+        let alone = vehicle(1, 1, 150.0, [1.6, 40.0], core::f32::consts::FRAC_PI_2, Powertrain::Petrol);
+        let other = vehicle(2, 4, 80.0, [27.2, 1.6], core::f32::consts::PI, Powertrain::Electric);
         let mut g: Graph<4, 12> = Graph::new();
         let mut actor = NativeActor::<4>::new(w.view());
         let (mut a, mut b) = ([0.0; 4], [0.0; 4]);
@@ -254,7 +254,7 @@ mod tests {
         let map = IntersectionMap::paper();
         let mut g: Graph<4, 12> = Graph::new();
         let mut actor = NativeActor::<4>::new(w.view());
-        let v = [vehicle(1, 1, 90.0, [1.6, -17.2], 1.57, Powertrain::Petrol)];
+        let v = [vehicle(1, 1, 90.0, [1.6, -17.2], core::f32::consts::FRAC_PI_2, Powertrain::Petrol)];
         let (mut a, mut b) = ([0.0; 4], [0.0; 4]);
         g.build(&map, &v, 0.0).unwrap();
         actor.infer(&g, &mut a).unwrap();

@@ -79,7 +79,9 @@ impl OnnxFile {
         let file = Self { proto, metadata };
         let version: u32 = file.number("rsu.contract_version")?;
         if version != CONTRACT_VERSION {
-            return Err(OnnxError::Contract(format!("contract version {version}, this runtime speaks {CONTRACT_VERSION}")));
+            return Err(OnnxError::Contract(format!(
+                "contract version {version}, this runtime speaks {CONTRACT_VERSION}"
+            )));
         }
         let n_max: usize = file.number("rsu.n_max")?;
         if n_max != crate::graph::N_MAX {
@@ -124,7 +126,8 @@ impl OnnxFile {
         let graph = self.proto.graph.as_ref().ok_or_else(|| OnnxError::Parse("no graph".into()))?;
         let mut params = Vec::with_capacity(PARAM_COUNT);
         for t in TENSORS {
-            let init = graph.initializer.iter().find(|i| i.name == t.name).ok_or(OnnxError::MissingInitializer(t.name))?;
+            let init =
+                graph.initializer.iter().find(|i| i.name == t.name).ok_or(OnnxError::MissingInitializer(t.name))?;
             let dims: Vec<usize> = init.dims.iter().map(|&d| d.max(0) as usize).collect();
             if dims != t.shape || init.dims.iter().any(|&d| d < 0) {
                 return Err(OnnxError::Shape { name: t.name, expected: t.shape.to_vec(), found: init.dims.clone() });
@@ -165,7 +168,7 @@ fn float_values(t: &TensorProto) -> Option<Vec<f32>> {
     if !t.float_data.is_empty() {
         return Some(t.float_data.clone());
     }
-    if t.raw_data.len() % 4 != 0 {
+    if !t.raw_data.len().is_multiple_of(4) {
         return None;
     }
     Some(t.raw_data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())

@@ -167,7 +167,8 @@ impl<const N: usize> Shield<N> {
 
     /// Occupancy of a conflict point at `point_m` by one trajectory: `(first, last)` step, if any.
     fn occupancy(&self, t: &Trajectory, point_m: f32) -> Option<(usize, usize)> {
-        let (from, to) = (point_m - self.config.conflict_radius_m, point_m + VEHICLE_LENGTH_M + self.config.conflict_radius_m);
+        let (from, to) =
+            (point_m - self.config.conflict_radius_m, point_m + VEHICLE_LENGTH_M + self.config.conflict_radius_m);
         let inside = |s: f32| s >= from && s <= to;
         let first = t.iter().position(|&s| inside(s))?;
         let last = t.iter().rposition(|&s| inside(s)).unwrap_or(first);

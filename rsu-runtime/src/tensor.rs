@@ -93,8 +93,8 @@ mod tests {
             powertrain: Powertrain::Petrol,
         };
         let mut g: Graph<4, 12> = Graph::new();
-        let leader = v(9, 1, 95.0, [1.6, -12.2], 1.5708);
-        let follower = v(2, 1, 80.0, [1.6, -27.2], 1.5708);
+        let leader = v(9, 1, 95.0, [1.6, -12.2], core::f32::consts::FRAC_PI_2);
+        let follower = v(2, 1, 80.0, [1.6, -27.2], core::f32::consts::FRAC_PI_2);
         g.build(&map, &[leader, follower], 0.75).unwrap();
         let mut d = DenseInputs::<4>::new();
         d.fill(&g);

@@ -30,12 +30,10 @@ impl TractPolicy {
         let tract = |e: TractError| OnnxError::Parse(format!("{e:#}"));
         let mut model = tract_onnx::onnx().model_for_proto_model(&file.proto).map_err(tract)?;
         let dense = DenseInputs::<N_MAX>::new();
-        let mut index = 0;
         let mut shapes: Vec<Vec<usize>> = Vec::new();
         dense.for_each_input(|_, shape, _| shapes.push(shape.to_vec()));
-        for shape in &shapes {
+        for (index, shape) in shapes.iter().enumerate() {
             model = model.with_input_fact(index, f32::fact(shape).into()).map_err(tract)?;
-            index += 1;
         }
         let plan = model.into_optimized().map_err(tract)?.into_runnable().map_err(tract)?;
         let state = plan.spawn().map_err(tract)?;

@@ -369,10 +369,8 @@ impl ActorWeights<std::boxed::Box<[f32; PARAM_COUNT]>> {
     pub fn from_blob_boxed(bytes: &[u8]) -> Result<Self, BlobError> {
         let mut r = Reader { bytes, at: 0 };
         let (a_min, a_max) = read_header(&mut r)?;
-        let mut params: std::boxed::Box<[f32; PARAM_COUNT]> = std::vec![0.0f32; PARAM_COUNT]
-            .into_boxed_slice()
-            .try_into()
-            .map_err(|_| BlobError::ParamCount)?;
+        let mut params: std::boxed::Box<[f32; PARAM_COUNT]> =
+            std::vec![0.0f32; PARAM_COUNT].into_boxed_slice().try_into().map_err(|_| BlobError::ParamCount)?;
         read_params(&mut r, &mut params)?;
         Ok(Self { a_min, a_max, params })
     }

@@ -121,7 +121,8 @@ fn run(cli: Cli) -> Result<(), String> {
                     Policy::<N_MAX, { rsu_runtime::graph::E_MAX }>::bounds(&policy)
                 }
             };
-            let mut shield = Box::new(Shield::<N_MAX>::new(ShieldConfig::new(map.speed_limit_mps(), bounds.0, bounds.1)));
+            let mut shield =
+                Box::new(Shield::<N_MAX>::new(ShieldConfig::new(map.speed_limit_mps(), bounds.0, bounds.1)));
             let mut verdicts = [Verdict::Advise(0.0); N_MAX];
             shield.check(&map, &graph, &proposed, &mut verdicts);
             let actions = graph
@@ -144,7 +145,12 @@ fn run(cli: Cli) -> Result<(), String> {
             let kept: Vec<u32> = graph.nodes().iter().map(|n| n.vehicle.id).collect();
             let over_capacity =
                 scene_value.reports.iter().map(|r| r.vehicle_id).filter(|id| !kept.contains(id)).collect();
-            let out = InferOutput { backend: format!("{backend:?}").to_lowercase(), omega: graph.omega(), actions, over_capacity };
+            let out = InferOutput {
+                backend: format!("{backend:?}").to_lowercase(),
+                omega: graph.omega(),
+                actions,
+                over_capacity,
+            };
             println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
         }
     }

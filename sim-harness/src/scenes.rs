@@ -130,7 +130,7 @@ fn on_path(id: u32, path: u8, s_m: f32, speed_mps: f32, accel_mps2: f32, powertr
 }
 
 fn fuel(i: u32) -> Powertrain {
-    if i % 2 == 0 { Powertrain::Petrol } else { Powertrain::Electric }
+    if i.is_multiple_of(2) { Powertrain::Petrol } else { Powertrain::Electric }
 }
 
 /// The golden scene set: empty, single vehicle, a two-vehicle crossing, a platoon, a merge, a dense
@@ -169,8 +169,9 @@ pub fn golden_set() -> Vec<(&'static str, Scene)> {
         ),
     ];
     // Dense crossing: one vehicle on each of the 12 movements, 0–12 m before or inside the junction.
-    let dense: Vec<VehicleReport> =
-        (0..12u32).map(|p| on_path(100 + p, p as u8, 94.0 + (p % 5) as f32 * 3.0, 5.0 + p as f32 * 0.5, 0.0, fuel(p))).collect();
+    let dense: Vec<VehicleReport> = (0..12u32)
+        .map(|p| on_path(100 + p, p as u8, 94.0 + (p % 5) as f32 * 3.0, 5.0 + p as f32 * 0.5, 0.0, fuel(p)))
+        .collect();
     set.push(("dense_crossing", Scene { omega: 0.45, reports: dense }));
     // Full capacity: 32 vehicles spread over the movements and along the approaches.
     let full: Vec<VehicleReport> = (0..32u32)
@@ -178,7 +179,9 @@ pub fn golden_set() -> Vec<(&'static str, Scene)> {
         .collect();
     set.push(("full_capacity", Scene { omega: 0.9, reports: full }));
     let over: Vec<VehicleReport> = (0..40u32)
-        .map(|i| on_path(300 + i, (i % 12) as u8, 5.0 + (i / 12) as f32 * 30.0 + (i % 4) as f32, 13.0, 0.0, fuel(i / 3)))
+        .map(|i| {
+            on_path(300 + i, (i % 12) as u8, 5.0 + (i / 12) as f32 * 30.0 + (i % 4) as f32, 13.0, 0.0, fuel(i / 3))
+        })
         .collect();
     set.push(("over_capacity", Scene { omega: 0.0, reports: over }));
     set.push(("omega_one", Scene { omega: 1.0, reports: vec![on_path(5, 5, 100.5, 4.0, 2.0, Powertrain::Electric)] }));

@@ -1,0 +1,126 @@
+//! Firmware image of the roadside unit for a Cortex-M7 (STM32H743-like: 2 MiB flash, 128 KiB
+//! DTCM; see memory/stm32h743.x).
+//!
+//! It links the whole tick path of [`rsu_runtime`] with the weights baked into flash: COBS frame
+//! decoding, the tracking table, the typed graph build, the native RGCN actor
+//! ([`NativeActor`] over [`EMBEDDED_WEIGHTS`]), the safety shield and advisory encoding. Its
+//! purpose is to measure flash, static RAM and stack on the real target, so it runs the loop on
+//! something real: a synthetic scene ([`scene`]) is written into a loopback link ([`loopback`]) and
+//! the RSU ticks on it, round after round, forever.
+//!
+//! Board support is deliberately absent. On a board, a BSP supplies the UART (anything with
+//! embedded-io `Read + ReadReady + Write`) in place of [`Loopback`], configures the clock tree and
+//! passes the real core frequency in place of [`CORE_CLOCK_HZ`].
+//!
+//! With the `qemu` feature the image runs under `qemu-system-arm -machine mps2-an500` (a
+//! Cortex-M7 with FPU), and after [`QEMU_ROUNDS`] rounds prints the RSU's counters and the stack's
+//! high-water mark over semihosting and exits.
+#![no_std]
+#![no_main]
+#![deny(missing_docs)]
+// The only `unsafe` of this crate is in the `qemu` feature's probes (src/qemu.rs).
+#![deny(unsafe_code)]
+
+mod clock;
+mod loopback;
+mod scene;
+#[cfg(feature = "qemu")]
+mod qemu;
+
+use cortex_m::delay::Delay;
+use cortex_m_rt::entry;
+use panic_halt as _;
+use rsu_runtime::graph::{E_MAX, N_MAX};
+use rsu_runtime::map::IntersectionMap;
+use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
+use rsu_runtime::rsu::{Clock, Rsu, RsuConfig};
+
+#[cfg(not(feature = "qemu"))]
+use crate::clock::CycleCounter;
+use crate::clock::TickClock;
+use crate::loopback::Loopback;
+use crate::scene::Scene;
+
+/// Core clock, Hz. Without a BSP nothing touches the clock tree, so the STM32H743 runs from its
+/// 64 MHz HSI out of reset; QEMU's mps2-an500 clocks the core (and SysTick) at 25 MHz.
+#[cfg(not(feature = "qemu"))]
+pub const CORE_CLOCK_HZ: u32 = 64_000_000;
+/// Core clock, Hz. Without a BSP nothing touches the clock tree, so the STM32H743 runs from its
+/// 64 MHz HSI out of reset; QEMU's mps2-an500 clocks the core (and SysTick) at 25 MHz.
+#[cfg(feature = "qemu")]
+pub const CORE_CLOCK_HZ: u32 = 25_000_000;
+
+/// Vehicles the RSU tracks (reports kept); the nearest [`N_MAX`] of them are controlled.
+pub const TRACKED: usize = 64;
+/// Loopback capacity, bytes: one round's reports plus one tick's advisories, with room to spare.
+pub const LINK_BYTES: usize = 8 * 1024;
+/// Ticks per scene round (one round = one burst of reports from every vehicle).
+pub const TICKS_PER_ROUND: u64 = 2;
+/// The ω presets an operator may select.
+pub const PRESETS: [f32; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
+/// Rounds run under QEMU before the report.
+#[cfg(feature = "qemu")]
+pub const QEMU_ROUNDS: u64 = 5;
+
+/// The policy: the native RGCN over the weights in flash.
+type Actor = NativeActor<'static, N_MAX>;
+/// The roadside unit as deployed: 32 controlled vehicles, every ordered pair an edge, 64 tracked.
+type RoadsideUnit = Rsu<'static, Actor, N_MAX, E_MAX, TRACKED>;
+
+#[entry]
+fn main() -> ! {
+    // `take` returns `Some` exactly once; this is that once.
+    let Some(mut core) = cortex_m::Peripherals::take() else { halt() };
+    let mut delay = Delay::new(core.SYST, CORE_CLOCK_HZ);
+    #[cfg(not(feature = "qemu"))]
+    let counter = CycleCounter::start(&mut core.DCB, core.DWT);
+    #[cfg(feature = "qemu")]
+    let counter = qemu::FpgaCounter;
+    let mut clock = TickClock::new(counter, CORE_CLOCK_HZ);
+
+    // Everything large lives in static storage (.bss), not on the stack. `singleton!` is cortex-m's
+    // safe wrapper: a `static mut MaybeUninit<T>` plus a taken flag, written once inside a critical
+    // section, handing out the only `&'static mut` to it (`None` on a second call, which cannot
+    // happen here since `main` runs once).
+    let Some(map) = cortex_m::singleton!(: IntersectionMap = IntersectionMap::paper()) else { halt() };
+    let map: &'static IntersectionMap = map;
+    let Some(scene) = cortex_m::singleton!(: Scene = Scene::paper()) else { halt() };
+    let Some(link) = cortex_m::singleton!(: Loopback<LINK_BYTES> = Loopback::new()) else { halt() };
+    let Some(rsu) = cortex_m::singleton!(: RoadsideUnit = Rsu::new(
+        map,
+        NativeActor::new(EMBEDDED_WEIGHTS.view()),
+        RsuConfig::default(),
+        &PRESETS,
+    )) else {
+        halt()
+    };
+
+    let mut link_errors: u32 = 0;
+    let mut round: u64 = 0;
+    loop {
+        // The radios deliver this period's reports; then the RSU runs its ticks on them. A full
+        // loopback fails only the tick that hit it (counted), as a dead UART would.
+        let now = clock.now_ms();
+        if scene.transmit(link, now).is_err() {
+            link_errors += 1;
+        }
+        if rsu.run(link, &mut delay, &mut clock, Some(TICKS_PER_ROUND)).is_err() {
+            link_errors += 1;
+        }
+        round = round.wrapping_add(1);
+        // Keep the results observable, so no optimiser may drop the work that produced them.
+        core::hint::black_box((rsu.stats(), link_errors, round));
+
+        #[cfg(feature = "qemu")]
+        if round == QEMU_ROUNDS {
+            qemu::report(rsu.stats(), link_errors, clock.now_ms());
+        }
+    }
+}
+
+/// Stops here for good (sleeping between interrupts).
+fn halt() -> ! {
+    loop {
+        cortex_m::asm::wfi();
+    }
+}

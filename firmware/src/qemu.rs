@@ -1,0 +1,104 @@
+//! What the `qemu` feature adds for runs under `qemu-system-arm -machine mps2-an500`: a tick
+//! counter QEMU actually models, the stack high-water probe, and the semihosting report.
+//!
+//! # Stack high-water mark
+//!
+//! cortex-m-rt's `paint-stack` feature fills the stack region, `_stack_end.._stack_start` (from
+//! the end of static RAM to the top of RAM), with `0xCCCC_CCCC` in the reset handler, before
+//! `main`. Whatever the program has pushed since has scrubbed the paint off, so the lowest word
+//! that no longer holds the pattern marks the deepest the stack has been touched.
+//!
+//! Caveat: this counts *touched* words. A frame that reserves a buffer it never writes lowers the
+//! stack pointer further than the paint shows, and exceptions (none are enabled in this image)
+//! would add their own frames. Budget a margin on top.
+#![allow(unsafe_code)]
+
+use cortex_m_semihosting::{debug, hprintln};
+use rsu_runtime::rsu::RsuStats;
+
+use crate::clock::TickCounter;
+
+/// The paint of cortex-m-rt's `paint-stack`.
+const PAINT: u32 = cortex_m_rt::STACK_PAINT_VALUE;
+
+/// `COUNTER` of the MPS2 FPGA I/O block (base 0x4002_8000, offset 0x18): counts up once per
+/// prescaler underflow, i.e. at the 25 MHz core clock with the reset prescale of 0.
+const FPGAIO_COUNTER: usize = 0x4002_8018;
+
+/// The MPS2 FPGA cycle counter. QEMU does not model the DWT cycle counter (`CYCCNT` reads 0), so
+/// under QEMU this drives the RSU's clock instead of [`crate::clock::CycleCounter`].
+pub struct FpgaCounter;
+
+impl TickCounter for FpgaCounter {
+    fn ticks(&mut self) -> u32 {
+        // SAFETY: a 4-aligned read-only register of the MPS2 FPGA I/O block, present on every
+        // mps2 machine of QEMU (this module is only compiled for the `qemu` feature, whose memory
+        // map is mps2-an500's); reading it has no side effect.
+        unsafe { core::ptr::read_volatile(FPGAIO_COUNTER as *const u32) }
+    }
+}
+
+unsafe extern "C" {
+    // Linker-script symbols of cortex-m-rt's link.x: only their addresses mean anything.
+    static _ram_start: u32;
+    static _stack_end: u32;
+    static _stack_start: u32;
+    static __sdata: u32;
+    static __edata: u32;
+    static __sbss: u32;
+    static __ebss: u32;
+}
+
+/// The address of a linker symbol.
+macro_rules! addr {
+    ($symbol:ident) => {
+        // Taking the address of an extern static reads nothing, so it needs no `unsafe`.
+        (&raw const $symbol) as usize
+    };
+}
+
+/// Bytes of stack touched since reset.
+pub fn high_water_bytes() -> usize {
+    let (bottom, top) = (addr!(_stack_end), addr!(_stack_start));
+    let mut at = bottom;
+    while at < top {
+        // SAFETY: `at` is a 4-aligned address inside the RAM region reserved for the stack
+        // (`_stack_end` is 4-aligned by link.x). Words below the deepest stack pointer belong to no
+        // Rust object; the scan stops at the first scrubbed word, so it never reads live frames
+        // except possibly that one word, and a volatile read of RAM has no side effect.
+        let word = unsafe { core::ptr::read_volatile(at as *const u32) };
+        if word != PAINT {
+            break;
+        }
+        at += 4;
+    }
+    top - at
+}
+
+/// Prints the counters, static RAM and the stack high-water mark, then ends the QEMU run:
+/// exit status 0 when the RSU ticked, advised and kept its stack inside the region.
+pub fn report(stats: RsuStats, link_errors: u32, now_ms: u64) -> ! {
+    let data = addr!(__edata) - addr!(__sdata);
+    let bss = addr!(__ebss) - addr!(__sbss);
+    let stack_region = addr!(_stack_start) - addr!(_stack_end);
+    let static_ram = addr!(_stack_end) - addr!(_ram_start);
+    let high_water = high_water_bytes();
+    hprintln!("rsu-firmware under QEMU mps2-an500, {} ms on the RSU clock", now_ms);
+    hprintln!(
+        "ticks {} reports {} advised {} local_planning {} rejected_frames {} stale_dropped {} link_errors {}",
+        stats.ticks,
+        stats.reports,
+        stats.advised,
+        stats.local_planning,
+        stats.rejected_frames,
+        stats.stale_dropped,
+        link_errors
+    );
+    hprintln!("ram: .data {} B, .bss {} B, static {} B", data, bss, static_ram);
+    hprintln!("stack: high-water {} B of a {} B region", high_water, stack_region);
+    let ok = stats.ticks > 0 && stats.advised > 0 && link_errors == 0 && high_water < stack_region;
+    debug::exit(if ok { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
+    loop {
+        cortex_m::asm::wfi();
+    }
+}

@@ -1,0 +1,73 @@
+//! A synthetic traffic scene on the paper's intersection, written into the link as framed vehicle
+//! reports: the stimulus that stands in for the vehicles' V2X radios.
+//!
+//! [`VEHICLES`] vehicles queue on the four approach lanes of the paper's junction
+//! ([`rsu_runtime::map::paper_paths`]), nine per lane 11 m apart, turning right, going straight or
+//! turning left in turn, each lane at its own speed (7–10 m/s). They wrap round the first 99 m of
+//! the approach (the stop line is at 100 m), so the queue keeps its spacing while the predicted
+//! trajectories reach into the junction's conflict zones. 36 vehicles are more than the RSU's
+//! `N_MAX = 32` controlled slots, so every tick exercises the nearest-vehicle selection and the
+//! over-capacity advisories as well as the graph build, the RGCN and the shield.
+
+use embedded_io::Write;
+use heapless::Vec;
+use rsu_runtime::map::{MAX_PATHS, PathGeometry, paper_paths};
+use rsu_runtime::message::{MAX_COBS_FRAME_LEN, Message, Powertrain, VehicleReport, encode_cobs_frame};
+
+/// Vehicles in the scene.
+pub const VEHICLES: usize = 36;
+/// Approach lanes (south, east, north, west), three movements each.
+const APPROACHES: usize = 4;
+/// Gap between consecutive vehicles of a lane, front to front, mm.
+const SPACING_MM: u64 = 11_000;
+/// Length of the stretch of approach the queues wrap round, mm: nine vehicles 11 m apart.
+const LOOP_MM: u64 = SPACING_MM * (VEHICLES / APPROACHES) as u64;
+
+/// The scene: the centre-lines (for positions and headings) and each vehicle's start and speed.
+pub struct Scene {
+    paths: Vec<PathGeometry, MAX_PATHS>,
+}
+
+impl Scene {
+    /// The scene on [`paper_paths`]. About 6 KiB: keep it in static storage.
+    pub fn paper() -> Self {
+        Self { paths: paper_paths() }
+    }
+
+    /// The report of vehicle `k` at `now_ms`.
+    fn report(&self, k: usize, now_ms: u64) -> Option<VehicleReport> {
+        let (approach, rank) = (k % APPROACHES, k / APPROACHES);
+        let path = 3 * approach + rank % 3;
+        let geometry = self.paths.get(path)?;
+        let speed_mps = 7 + approach as u64;
+        // In whole millimetres (m/s × ms), so the position stays exact however long the unit runs.
+        let start_mm = 5_000 + SPACING_MM * rank as u64;
+        let position_m = ((start_mm + speed_mps * (now_ms % LOOP_MM)) % LOOP_MM) as f32 / 1000.0;
+        let ([x_m, y_m], heading_rad) = geometry.pose_at(position_m);
+        Some(VehicleReport {
+            vehicle_id: 1000 + k as u32,
+            timestamp_ms: now_ms,
+            path: path as u8,
+            position_m,
+            x_m,
+            y_m,
+            heading_rad,
+            speed_mps: speed_mps as f32,
+            accel_mps2: 0.0,
+            powertrain: if k % 3 == 0 { Powertrain::Electric } else { Powertrain::Petrol },
+        })
+    }
+
+    /// Writes every vehicle's report at `now_ms` into `link`, one COBS frame each.
+    pub fn transmit<L: Write>(&self, link: &mut L, now_ms: u64) -> Result<(), L::Error> {
+        let mut frame = [0u8; MAX_COBS_FRAME_LEN];
+        for k in 0..VEHICLES {
+            let Some(report) = self.report(k, now_ms) else { continue };
+            // A report always fits MAX_COBS_FRAME_LEN; a failure would only drop this one frame.
+            if let Ok(bytes) = encode_cobs_frame(&Message::Report(report), &mut frame) {
+                link.write_all(bytes)?;
+            }
+        }
+        Ok(())
+    }
+}
