@@ -23,12 +23,14 @@ if [ ! -x .venv/bin/python ]; then
   echo "== venv: .venv"
   python3 -m venv .venv
 fi
+# SUMO (netconvert, sumo) comes from the eclipse-sumo package, pinned; the harness finds it in .venv/bin.
+SUMO_PIN="eclipse-sumo==1.28.0"
 # The stamp skips the (large) torch install when the pinned requirements have not changed.
-stamp=.venv/.model-export.stamp
-want=$(sha256sum model-export/pyproject.toml | cut -d' ' -f1)
+stamp=.venv/.setup.stamp
+want=$(cat model-export/pyproject.toml <(echo "$SUMO_PIN") | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  echo "== pip: model-export and its pinned dependencies"
-  .venv/bin/pip install -q --disable-pip-version-check -e 'model-export[test]'
+  echo "== pip: model-export and its pinned dependencies, $SUMO_PIN"
+  .venv/bin/pip install -q --disable-pip-version-check -e 'model-export[test]' "$SUMO_PIN"
   echo "$want" > "$stamp"
 fi
 echo "setup done"

@@ -227,7 +227,8 @@ impl IntersectionMap {
         PAPER.build(13.89).unwrap_or_else(|_| unreachable_map())
     }
 
-    /// The reference code's geometry (50 m arms, 30 m/s, junction radius 7.44 m).
+    /// The reference code's geometry (50 m arms, 30 m/s, centre node radius 7.44 m as in the reference code,
+    /// which SUMO turns into a junction half-size of 3.2 m + 7.44 m = 10.64 m).
     pub fn reference() -> Self {
         REFERENCE.build(30.0).unwrap_or_else(|_| unreachable_map())
     }
@@ -283,8 +284,11 @@ pub fn paper_paths() -> Vec<PathGeometry, MAX_PATHS> {
 }
 
 const PAPER: SquareJunction = SquareJunction { half_size_m: 7.2, lane_offset_m: 1.6, approach_m: 100.0, exit_m: 50.0 };
+/// SUMO 1.28 puts the border of a one-lane 4-way junction one lane width plus the corner radius from its
+/// centre: 3.2 + 4 = 7.2 m with the default radius (paper), 3.2 + 7.44 = 10.64 m with the reference code's
+/// radius 7.44 m; lanes run 1.6 m right of the arm axis (`sim-harness/scenarios`, `sim-harness map`).
 const REFERENCE: SquareJunction =
-    SquareJunction { half_size_m: 7.44, lane_offset_m: 1.6, approach_m: 50.0, exit_m: 50.0 };
+    SquareJunction { half_size_m: 10.64, lane_offset_m: 1.6, approach_m: 50.0, exit_m: 50.0 };
 
 /// Builds a map from centre-lines: path lengths from the polylines, crossing points from segment
 /// intersections inside the junction, merge points where two movements from different approaches join one

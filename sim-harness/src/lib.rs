@@ -2,3 +2,4 @@
 #![deny(missing_docs)]
 
 pub mod scenes;
+pub mod sumo_map;

@@ -2,14 +2,15 @@
 //!
 //! - `weights`: copy the actor's parameters out of an ONNX file into the postcard blob that firmware embeds;
 //! - `golden-scenes`: write the golden input scenes, built by the Rust graph builder;
-//! - `infer`: run a policy on one recorded scene and print its actions as JSON.
+//! - `infer`: run a policy on one recorded scene and print its actions as JSON;
+//! - `map`: build a scenario's SUMO network with netconvert and write its intersection map (postcard).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use rsu_runtime::graph::N_MAX;
-use rsu_runtime::map::IntersectionMap;
+use rsu_runtime::map::{ConflictKind, IntersectionMap};
 use rsu_runtime::model::{NativeActor, Policy};
 use rsu_runtime::onnx::{OnnxFile, write_atomically};
 use rsu_runtime::shield::{Shield, ShieldConfig, Verdict};
@@ -17,6 +18,7 @@ use rsu_runtime::tract::TractPolicy;
 use serde::Serialize;
 
 use sim_harness::scenes;
+use sim_harness::sumo_map::{self, Scenario};
 
 #[derive(Parser)]
 #[command(name = "sim-harness", version, about = "Closed-loop harness and host tools for the RSU runtime")]
@@ -31,6 +33,23 @@ enum Backend {
     Native,
     /// The ONNX file through tract.
     Tract,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+enum ScenarioArg {
+    /// 100 m approaches, 50 m exits, 13.89 m/s.
+    Paper,
+    /// 50 m arms, 30 m/s, centre radius 7.44 m (the reference code's network).
+    Reference,
+}
+
+impl From<ScenarioArg> for Scenario {
+    fn from(s: ScenarioArg) -> Self {
+        match s {
+            ScenarioArg::Paper => Scenario::Paper,
+            ScenarioArg::Reference => Scenario::Reference,
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -61,6 +80,24 @@ enum Command {
         /// Inference backend.
         #[arg(long, value_enum, default_value_t = Backend::Native)]
         backend: Backend,
+    },
+    /// Build a scenario's SUMO network (netconvert) and write the intersection map made from its lane shapes.
+    Map {
+        /// Scenario.
+        #[arg(long, value_enum)]
+        scenario: ScenarioArg,
+        /// Postcard map to write [default: <scenarios>/<scenario>/map.postcard].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Network to write [default: <scenarios>/<scenario>/<scenario>.net.xml].
+        #[arg(long)]
+        net: Option<PathBuf>,
+        /// Directory holding the scenarios' plain-XML sources.
+        #[arg(long, default_value = "sim-harness/scenarios")]
+        scenarios: PathBuf,
+        /// netconvert to run [default: $SUMO_HOME/bin, then a virtual environment's bin, then PATH].
+        #[arg(long)]
+        netconvert: Option<PathBuf>,
     },
 }
 
@@ -153,8 +190,57 @@ fn run(cli: Cli) -> Result<(), String> {
             };
             println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
         }
+        Command::Map { scenario, out, net, scenarios, netconvert } => {
+            let scenario = Scenario::from(scenario);
+            let netconvert = match netconvert {
+                Some(path) => path,
+                None => sumo_map::locate_netconvert().map_err(|e| e.to_string())?,
+            };
+            let out = out.unwrap_or_else(|| scenario.map(&scenarios));
+            let net = net.unwrap_or_else(|| scenario.net(&scenarios));
+            let built = sumo_map::build_scenario(&netconvert, &scenarios, scenario, &net).map_err(|e| e.to_string())?;
+            let bytes = built.to_postcard().map_err(|e| e.to_string())?;
+            write_atomically(&out, &bytes).map_err(|e| format!("writing {}: {e}", out.display()))?;
+            print_map_summary(scenario, &built);
+            eprintln!(
+                "wrote {} and {} ({} bytes) with {}",
+                net.display(),
+                out.display(),
+                bytes.len(),
+                netconvert.display()
+            );
+        }
     }
     Ok(())
+}
+
+fn print_map_summary(scenario: Scenario, built: &sumo_map::SumoMap) {
+    let map = &built.map;
+    println!("scenario {}: {} paths, speed limit {} m/s", scenario.name(), map.path_count(), map.speed_limit_mps());
+    println!("path  from exit turn      entry_m  exit_m  length_m  lanes");
+    for id in 0..map.path_count() as u8 {
+        let Some(p) = map.path(id) else { continue };
+        let lanes = built.lanes.get(id as usize).map(|l| l.join(" ")).unwrap_or_default();
+        println!(
+            "{id:>4}  {:>4} {:>4} {:<8} {:>8.2} {:>7.2} {:>9.2}  {lanes}",
+            sumo_map::ARMS[p.approach as usize % 4],
+            sumo_map::ARMS[p.exit as usize % 4],
+            format!("{:?}", p.turn),
+            p.entry_m,
+            p.exit_m,
+            p.length_m
+        );
+    }
+    let crossings = map.conflicts().iter().filter(|c| c.kind == ConflictKind::Crossing).count();
+    println!(
+        "{} conflicts ({crossings} crossings, {} merges)",
+        map.conflicts().len(),
+        map.conflicts().len() - crossings
+    );
+    for c in map.conflicts() {
+        let kind = format!("{:?}", c.kind);
+        println!("  {:>2} x {:>2}  {kind:<8}  s_a {:>7.2}  s_b {:>7.2}", c.path_a, c.path_b, c.s_a_m, c.s_b_m);
+    }
 }
 
 fn main() -> ExitCode {
