@@ -17,20 +17,23 @@ pub trait TickCounter {
 }
 
 /// The DWT cycle counter (`CYCCNT`), counting core clock cycles.
+#[cfg_attr(feature = "qemu", allow(dead_code))]
 pub struct CycleCounter {
+    _dcb: DCB,
     _dwt: DWT,
 }
 
 impl CycleCounter {
     /// Turns on tracing (`DEMCR.TRCENA`, which powers the DWT), unlocks the DWT on the M7 (whose
     /// lock access register keeps it read-only until unlocked) and starts the cycle counter.
-    /// Takes the DWT so that nothing else reconfigures it.
-    pub fn start(dcb: &mut DCB, mut dwt: DWT) -> Self {
+    /// Takes the DCB and the DWT so that nothing else reconfigures them.
+    #[cfg_attr(feature = "qemu", allow(dead_code))]
+    pub fn start(mut dcb: DCB, mut dwt: DWT) -> Self {
         dcb.enable_trace();
         DWT::unlock();
         dwt.set_cycle_count(0);
         dwt.enable_cycle_counter();
-        Self { _dwt: dwt }
+        Self { _dcb: dcb, _dwt: dwt }
     }
 }
 

@@ -23,9 +23,9 @@
 
 mod clock;
 mod loopback;
-mod scene;
 #[cfg(feature = "qemu")]
 mod qemu;
+mod scene;
 
 use cortex_m::delay::Delay;
 use cortex_m_rt::entry;
@@ -67,33 +67,67 @@ type Actor = NativeActor<'static, N_MAX>;
 /// The roadside unit as deployed: 32 controlled vehicles, every ordered pair an edge, 64 tracked.
 type RoadsideUnit = Rsu<'static, Actor, N_MAX, E_MAX, TRACKED>;
 
+/// What the loop runs on, all in static storage.
+struct App {
+    rsu: &'static mut RoadsideUnit,
+    scene: &'static Scene,
+    link: &'static mut Loopback<LINK_BYTES>,
+}
+
+/// Builds the map, the scene, the link and the RSU in static storage (.bss), none of it on the
+/// stack for good.
+///
+/// `singleton!` is cortex-m's safe wrapper for this: a `static mut MaybeUninit<T>` plus a taken
+/// flag, written once inside a critical section, handing out the only `&'static mut` to it (`None`
+/// on a second call; each runs once). Each constructor is its own non-inlined function, so their
+/// temporaries (the scene's path geometry alone is over 13 KiB) share one stretch of stack
+/// in turn and are gone before the loop starts, instead of adding up in `main`'s frame forever.
+fn init() -> Option<App> {
+    let map = init_map()?;
+    Some(App { scene: init_scene()?, link: init_link()?, rsu: init_rsu(map)? })
+}
+
+/// The paper's intersection as postcard (written by build.rs): in the field the map is data too,
+/// configured per junction rather than compiled in as geometry.
+static PAPER_MAP: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/paper.map"));
+
+#[inline(never)]
+fn init_map() -> Option<&'static IntersectionMap> {
+    let map = IntersectionMap::from_postcard(PAPER_MAP).ok()?;
+    cortex_m::singleton!(: IntersectionMap = map).map(|map| &*map)
+}
+
+#[inline(never)]
+fn init_scene() -> Option<&'static Scene> {
+    cortex_m::singleton!(: Scene = Scene::paper()).map(|scene| &*scene)
+}
+
+#[inline(never)]
+fn init_link() -> Option<&'static mut Loopback<LINK_BYTES>> {
+    cortex_m::singleton!(: Loopback<LINK_BYTES> = Loopback::new())
+}
+
+#[inline(never)]
+#[expect(clippy::mut_from_ref, reason = "the `&mut` is the singleton's static, not a reborrow of `map`")]
+fn init_rsu(map: &'static IntersectionMap) -> Option<&'static mut RoadsideUnit> {
+    let policy = NativeActor::new(EMBEDDED_WEIGHTS.view());
+    cortex_m::singleton!(: RoadsideUnit = Rsu::new(map, policy, RsuConfig::default(), &PRESETS))
+}
+
 #[entry]
 fn main() -> ! {
     // `take` returns `Some` exactly once; this is that once.
-    let Some(mut core) = cortex_m::Peripherals::take() else { halt() };
+    let Some(core) = cortex_m::Peripherals::take() else { halt() };
     let mut delay = Delay::new(core.SYST, CORE_CLOCK_HZ);
     #[cfg(not(feature = "qemu"))]
-    let counter = CycleCounter::start(&mut core.DCB, core.DWT);
+    let counter = CycleCounter::start(core.DCB, core.DWT);
     #[cfg(feature = "qemu")]
     let counter = qemu::FpgaCounter;
     let mut clock = TickClock::new(counter, CORE_CLOCK_HZ);
 
-    // Everything large lives in static storage (.bss), not on the stack. `singleton!` is cortex-m's
-    // safe wrapper: a `static mut MaybeUninit<T>` plus a taken flag, written once inside a critical
-    // section, handing out the only `&'static mut` to it (`None` on a second call, which cannot
-    // happen here since `main` runs once).
-    let Some(map) = cortex_m::singleton!(: IntersectionMap = IntersectionMap::paper()) else { halt() };
-    let map: &'static IntersectionMap = map;
-    let Some(scene) = cortex_m::singleton!(: Scene = Scene::paper()) else { halt() };
-    let Some(link) = cortex_m::singleton!(: Loopback<LINK_BYTES> = Loopback::new()) else { halt() };
-    let Some(rsu) = cortex_m::singleton!(: RoadsideUnit = Rsu::new(
-        map,
-        NativeActor::new(EMBEDDED_WEIGHTS.view()),
-        RsuConfig::default(),
-        &PRESETS,
-    )) else {
-        halt()
-    };
+    let Some(App { rsu, scene, link }) = init() else { halt() };
+    #[cfg(feature = "qemu")]
+    let init_stack = qemu::repaint_free_stack();
 
     let mut link_errors: u32 = 0;
     let mut round: u64 = 0;
@@ -113,7 +147,7 @@ fn main() -> ! {
 
         #[cfg(feature = "qemu")]
         if round == QEMU_ROUNDS {
-            qemu::report(rsu.stats(), link_errors, clock.now_ms());
+            qemu::report(rsu.stats(), link_errors, clock.now_ms(), init_stack);
         }
     }
 }

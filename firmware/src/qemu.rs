@@ -8,6 +8,9 @@
 //! `main`. Whatever the program has pushed since has scrubbed the paint off, so the lowest word
 //! that no longer holds the pattern marks the deepest the stack has been touched.
 //!
+//! [`repaint_free_stack`] paints the free stack again after `init`, so the loop's own peak is
+//! reported apart from the one-off peak of building the map and the RSU.
+//!
 //! Caveat: this counts *touched* words. A frame that reserves a buffer it never writes lowers the
 //! stack pointer further than the paint shows, and exceptions (none are enabled in this image)
 //! would add their own frames. Budget a margin on top.
@@ -75,9 +78,26 @@ pub fn high_water_bytes() -> usize {
     top - at
 }
 
-/// Prints the counters, static RAM and the stack high-water mark, then ends the QEMU run:
-/// exit status 0 when the RSU ticked, advised and kept its stack inside the region.
-pub fn report(stats: RsuStats, link_errors: u32, now_ms: u64) -> ! {
+/// Bytes of stack touched so far (by start-up and [`crate::init`]); then paints the free stack
+/// again, everything below this function's own frame, so that [`report`] measures the loop alone.
+#[inline(never)]
+pub fn repaint_free_stack() -> usize {
+    let touched = high_water_bytes();
+    let sp = cortex_m::register::msp::read() as usize;
+    let mut at = addr!(_stack_end);
+    while at < sp {
+        // SAFETY: `_stack_end..sp` is stack below the deepest live frame (this one's): no Rust object
+        // lives there, no interrupt is enabled that could push onto it, and `at` is 4-aligned RAM.
+        unsafe { core::ptr::write_volatile(at as *mut u32, PAINT) };
+        at += 4;
+    }
+    touched
+}
+
+/// Prints the counters, static RAM and the stack high-water marks (`init_stack` from
+/// [`repaint_free_stack`]), then ends the QEMU run: exit status 0 when the RSU ticked, advised and
+/// kept its stack inside the region.
+pub fn report(stats: RsuStats, link_errors: u32, now_ms: u64, init_stack: usize) -> ! {
     let data = addr!(__edata) - addr!(__sdata);
     let bss = addr!(__ebss) - addr!(__sbss);
     let stack_region = addr!(_stack_start) - addr!(_stack_end);
@@ -95,8 +115,13 @@ pub fn report(stats: RsuStats, link_errors: u32, now_ms: u64) -> ! {
         link_errors
     );
     hprintln!("ram: .data {} B, .bss {} B, static {} B", data, bss, static_ram);
-    hprintln!("stack: high-water {} B of a {} B region", high_water, stack_region);
-    let ok = stats.ticks > 0 && stats.advised > 0 && link_errors == 0 && high_water < stack_region;
+    hprintln!(
+        "stack: high-water {} B in start-up + init, {} B in the loop, of a {} B region",
+        init_stack,
+        high_water,
+        stack_region
+    );
+    let ok = stats.ticks > 0 && stats.advised > 0 && link_errors == 0 && high_water.max(init_stack) < stack_region;
     debug::exit(if ok { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
     loop {
         cortex_m::asm::wfi();

@@ -1,13 +1,15 @@
 //! A synthetic traffic scene on the paper's intersection, written into the link as framed vehicle
 //! reports: the stimulus that stands in for the vehicles' V2X radios.
 //!
-//! [`VEHICLES`] vehicles queue on the four approach lanes of the paper's junction
-//! ([`rsu_runtime::map::paper_paths`]), nine per lane 11 m apart, turning right, going straight or
-//! turning left in turn, each lane at its own speed (7–10 m/s). They wrap round the first 99 m of
-//! the approach (the stop line is at 100 m), so the queue keeps its spacing while the predicted
-//! trajectories reach into the junction's conflict zones. 36 vehicles are more than the RSU's
-//! `N_MAX = 32` controlled slots, so every tick exercises the nearest-vehicle selection and the
-//! over-capacity advisories as well as the graph build, the RGCN and the shield.
+//! [`VEHICLES`] vehicles drive the paper's junction ([`rsu_runtime::map::paper_paths`]): nine per
+//! approach lane, 17 m apart front to front, turning right, going straight or turning left in turn,
+//! each approach at its own speed (7–10 m/s) and 4 m staggered against the previous one. They wrap
+//! round the first 153 m of their paths (approach, junction and part of the exit), so the queues keep
+//! their spacing while vehicles keep crossing the conflict zones. 36 vehicles are more than the
+//! RSU's `N_MAX = 32` controlled slots, so every tick exercises the nearest-vehicle selection and
+//! the over-capacity advisories as well as the graph build, the RGCN and the shield. (The shield is
+//! conservative in traffic this dense: most vehicles get a local-planning advisory, a few an
+//! acceleration.)
 
 use embedded_io::Write;
 use heapless::Vec;
@@ -19,8 +21,10 @@ pub const VEHICLES: usize = 36;
 /// Approach lanes (south, east, north, west), three movements each.
 const APPROACHES: usize = 4;
 /// Gap between consecutive vehicles of a lane, front to front, mm.
-const SPACING_MM: u64 = 11_000;
-/// Length of the stretch of approach the queues wrap round, mm: nine vehicles 11 m apart.
+const SPACING_MM: u64 = 17_000;
+/// Offset of each approach's queue against the previous approach's, mm.
+const STAGGER_MM: u64 = 4_000;
+/// Length of the stretch of path the queues wrap round, mm: nine vehicles 17 m apart.
 const LOOP_MM: u64 = SPACING_MM * (VEHICLES / APPROACHES) as u64;
 
 /// The scene: the centre-lines (for positions and headings) and each vehicle's start and speed.
@@ -41,7 +45,7 @@ impl Scene {
         let geometry = self.paths.get(path)?;
         let speed_mps = 7 + approach as u64;
         // In whole millimetres (m/s × ms), so the position stays exact however long the unit runs.
-        let start_mm = 5_000 + SPACING_MM * rank as u64;
+        let start_mm = 5_000 + STAGGER_MM * approach as u64 + SPACING_MM * rank as u64;
         let position_m = ((start_mm + speed_mps * (now_ms % LOOP_MM)) % LOOP_MM) as f32 / 1000.0;
         let ([x_m, y_m], heading_rad) = geometry.pose_at(position_m);
         Some(VehicleReport {
@@ -54,7 +58,7 @@ impl Scene {
             heading_rad,
             speed_mps: speed_mps as f32,
             accel_mps2: 0.0,
-            powertrain: if k % 3 == 0 { Powertrain::Electric } else { Powertrain::Petrol },
+            powertrain: if k.is_multiple_of(3) { Powertrain::Electric } else { Powertrain::Petrol },
         })
     }
 
