@@ -39,11 +39,21 @@ pub struct RsuConfig {
     pub max_read_per_tick: usize,
     /// Initial ω.
     pub omega: f32,
+    /// Run the safety shield. Off only for measuring what the policy alone does (`--shield off`):
+    /// accelerations are then just clamped, and NaN or infinite outputs still become local planning.
+    pub shield: bool,
 }
 
 impl Default for RsuConfig {
     fn default() -> Self {
-        Self { period_ms: 100, stale_after_ms: 500, advisory_valid_ms: 200, max_read_per_tick: 16 * 1024, omega: 0.5 }
+        Self {
+            period_ms: 100,
+            stale_after_ms: 500,
+            advisory_valid_ms: 200,
+            max_read_per_tick: 16 * 1024,
+            omega: 0.5,
+            shield: true,
+        }
     }
 }
 
@@ -267,7 +277,11 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
             proposed = [f32::NAN; N];
         }
         let mut verdicts = [Verdict::LocalPlanning(LocalPlanningReason::OverCapacity); N];
-        self.shield.check(self.map, &self.graph, &proposed, &mut verdicts);
+        if self.config.shield {
+            self.shield.check(self.map, &self.graph, &proposed, &mut verdicts);
+        } else {
+            self.shield.clamp_only(self.graph.nodes().len(), &proposed, &mut verdicts);
+        }
         let valid_for_ms = self.config.advisory_valid_ms;
         for (node, verdict) in self.graph.nodes().iter().zip(verdicts.iter()) {
             let kind = match *verdict {
@@ -428,6 +442,25 @@ mod tests {
         let stats = rsu.stats();
         assert_eq!((stats.rejected_unknown_path, stats.rejected_frames, stats.operator_commands), (1, 1, 1));
         assert_eq!(rsu.omega(), 0.9);
+    }
+
+    #[test]
+    fn shield_off_only_clamps() {
+        let map = IntersectionMap::paper();
+        // Two vehicles 1 m apart on one path: the shield rejects both, clamping alone does not.
+        for (shield, advised) in [(true, 0), (false, 2)] {
+            let config = RsuConfig { shield, ..RsuConfig::default() };
+            let mut rsu: Rsu<'_, _, 4, 12, 16> = Rsu::new(&map, Constant(9.0), config, &[]);
+            let mut link = Link { rx: heapless::Deque::new(), tx: heapless::Vec::new() };
+            send(&mut link, &report(1, 1, 50.0));
+            send(&mut link, &report(2, 1, 51.0));
+            assert_eq!(rsu.tick(&mut link, 0).unwrap().advised, advised);
+            for a in advisories(&mut link) {
+                if let AdvisoryKind::Accelerate { accel_mps2, .. } = a.kind {
+                    assert_eq!(accel_mps2, 5.0);
+                }
+            }
+        }
     }
 
     #[test]

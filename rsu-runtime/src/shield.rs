@@ -104,6 +104,21 @@ impl<const N: usize> Shield<N> {
         }
     }
 
+    /// Only clamps `proposed` into the bounds (non-finite values become local planning), for the first `n`
+    /// slots; the rest are over capacity. What the RSU advertises with the shield switched off.
+    pub fn clamp_only(&self, n: usize, proposed: &[f32; N], verdicts: &mut [Verdict; N]) {
+        let (lo, hi) = (self.config.a_min_mps2, self.config.a_max_mps2);
+        for (slot, (verdict, &a)) in verdicts.iter_mut().zip(proposed.iter()).enumerate() {
+            *verdict = if slot >= n {
+                Verdict::LocalPlanning(LocalPlanningReason::OverCapacity)
+            } else if a.is_finite() {
+                Verdict::Advise(a.clamp(lo, hi))
+            } else {
+                Verdict::LocalPlanning(LocalPlanningReason::InvalidPolicyOutput)
+            };
+        }
+    }
+
     /// Checks `proposed` accelerations for the vehicles of `graph`, writing one verdict per node slot.
     pub fn check<const E: usize>(
         &mut self,
@@ -113,14 +128,8 @@ impl<const N: usize> Shield<N> {
         verdicts: &mut [Verdict; N],
     ) {
         let nodes = graph.nodes();
-        let (lo, hi) = (self.config.a_min_mps2, self.config.a_max_mps2);
+        self.clamp_only(nodes.len(), proposed, verdicts);
         for (slot, node) in nodes.iter().enumerate() {
-            let a = proposed[slot];
-            verdicts[slot] = if a.is_finite() {
-                Verdict::Advise(a.clamp(lo, hi))
-            } else {
-                Verdict::LocalPlanning(LocalPlanningReason::InvalidPolicyOutput)
-            };
             let accel = if let Verdict::Advise(a) = verdicts[slot] { a } else { 0.0 };
             let mut trajectory = [0.0; HORIZON_STEPS + 1];
             self.roll(&node.vehicle, accel, &mut trajectory);
@@ -129,9 +138,6 @@ impl<const N: usize> Shield<N> {
             self.cruise[slot] = trajectory;
             self.roll(&node.vehicle, -self.config.fallback_decel_mps2, &mut trajectory);
             self.brake[slot] = trajectory;
-        }
-        for v in verdicts.iter_mut().skip(nodes.len()) {
-            *v = Verdict::LocalPlanning(LocalPlanningReason::OverCapacity);
         }
         // Each round can only move vehicles from Advise to LocalPlanning, so N + 1 rounds reach the fixed point.
         for _ in 0..=nodes.len() {

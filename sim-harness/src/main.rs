@@ -17,6 +17,8 @@ use rsu_runtime::shield::{Shield, ShieldConfig, Verdict};
 use rsu_runtime::tract::TractPolicy;
 use serde::Serialize;
 
+use sim_harness::closed_loop::{self, LoopConfig};
+use sim_harness::scenario::ScenarioSpec;
 use sim_harness::scenes;
 use sim_harness::sumo_map::{self, Scenario};
 
@@ -52,6 +54,20 @@ impl From<ScenarioArg> for Scenario {
     }
 }
 
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+enum ScenarioName {
+    /// The paper's setting.
+    Paper,
+    /// The reference code's setting.
+    Reference,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+enum OnOff {
+    On,
+    Off,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Write the native runtime's weight blob from an ONNX file.
@@ -68,6 +84,37 @@ enum Command {
         /// File to write.
         #[arg(long, default_value = "onnx/golden/scenes.json")]
         out: PathBuf,
+    },
+    /// One closed-loop run in real SUMO: every decision through the RSU runtime; writes DIR/run.json,
+    /// DIR/trips.csv and DIR/steps.csv.
+    Run {
+        /// Exported actor.
+        #[arg(long, default_value = "onnx/pareto.onnx")]
+        model: PathBuf,
+        /// `paper` (continuous 1200 veh/h) or `reference` (one 4-vehicle episode).
+        #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
+        scenario: ScenarioName,
+        /// Simulated seconds (paper scenario).
+        #[arg(long, default_value_t = 300.0)]
+        duration: f64,
+        /// Trade-off weight ω ∈ [0, 1].
+        #[arg(long, default_value_t = 0.5)]
+        omega: f32,
+        /// Experiment seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Inference backend.
+        #[arg(long, value_enum, default_value_t = Backend::Native)]
+        backend: Backend,
+        /// Safety shield.
+        #[arg(long, value_enum, default_value_t = OnOff::On)]
+        shield: OnOff,
+        /// Output folder.
+        #[arg(long, default_value = "results/run")]
+        out: PathBuf,
+        /// Watch it in sumo-gui.
+        #[arg(long)]
+        gui: bool,
     },
     /// Print a policy's actions for one recorded scene (`{"omega": w, "reports": [...]}`) as JSON.
     Infer {
@@ -136,6 +183,43 @@ fn run(cli: Cli) -> Result<(), String> {
             let json = serde_json::to_string(&golden).map_err(|e| e.to_string())?;
             write_atomically(&out, json.as_bytes()).map_err(|e| format!("writing {}: {e}", out.display()))?;
             eprintln!("wrote {} scenes to {}", golden.scenes.len(), out.display());
+        }
+        Command::Run { model, scenario, duration, omega, seed, backend, shield, out, gui } => {
+            if !(0.0..=1.0).contains(&omega) {
+                return Err(format!("--omega must lie in [0, 1], got {omega}"));
+            }
+            if !(duration.is_finite() && duration > 0.0) {
+                return Err(format!("--duration must be a positive number of seconds, got {duration}"));
+            }
+            let spec = match scenario {
+                ScenarioName::Paper => ScenarioSpec::paper().with_duration_s(duration),
+                ScenarioName::Reference => ScenarioSpec::reference(),
+            };
+            let config = LoopConfig { spec, seed, omega, shield: shield == OnOff::On, work_dir: out.join("sumo"), gui };
+            let result = match backend {
+                Backend::Native => {
+                    let file = OnnxFile::read(&model).map_err(|e| format!("{}: {e}", model.display()))?;
+                    let weights = file.weights().map_err(|e| format!("{}: {e}", model.display()))?;
+                    closed_loop::run(&config, NativeActor::<N_MAX>::new(weights.view()))?
+                }
+                Backend::Tract => {
+                    let policy = TractPolicy::from_path(&model).map_err(|e| format!("{}: {e}", model.display()))?;
+                    closed_loop::run(&config, policy)?
+                }
+            };
+            write_run(&out, &result)?;
+            println!(
+                "{} steps in {:.1} s ({:.0} steps/s); {} trips, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions; wrote {}",
+                result.steps,
+                result.wall_s,
+                result.steps as f64 / result.wall_s.max(1e-9),
+                result.trips.len(),
+                fmt_opt(result.mean_travel_time_s(), "s"),
+                fmt_opt(result.co2_per_petrol_trip_g(), "g"),
+                fmt_opt(result.fairness_gap_s(), "s"),
+                result.collisions,
+                out.display()
+            );
         }
         Command::Infer { model, scene, backend } => {
             let text = std::fs::read_to_string(&scene).map_err(|e| format!("{}: {e}", scene.display()))?;
@@ -241,6 +325,73 @@ fn print_map_summary(scenario: Scenario, built: &sumo_map::SumoMap) {
         let kind = format!("{:?}", c.kind);
         println!("  {:>2} x {:>2}  {kind:<8}  s_a {:>7.2}  s_b {:>7.2}", c.path_a, c.path_b, c.s_a_m, c.s_b_m);
     }
+}
+
+fn fmt_opt(value: Option<f64>, unit: &str) -> String {
+    value.map_or_else(|| "n/a".to_string(), |v| format!("{v:.2} {unit}"))
+}
+
+/// Writes run.json (summary and trips), trips.csv and steps.csv, each atomically.
+fn write_run(out: &std::path::Path, r: &closed_loop::RunResult) -> Result<(), String> {
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let summary = serde_json::json!({
+        "omega": r.omega,
+        "shield": r.shield,
+        "steps": r.steps,
+        "wall_s": r.wall_s,
+        "collisions": r.collisions,
+        "trips": r.trips.len(),
+        "mean_travel_time_s": r.mean_travel_time_s(),
+        "co2_per_petrol_trip_g": r.co2_per_petrol_trip_g(),
+        "fairness_gap_s": r.fairness_gap_s(),
+        "mean_reward": {
+            "efficiency": mean(r.step_records.iter().map(|s| s.reward.efficiency)),
+            "environment": mean(r.step_records.iter().map(|s| s.reward.environment)),
+            "safety": mean(r.step_records.iter().map(|s| s.reward.safety)),
+            "omega": mean(r.step_records.iter().map(|s| s.reward_omega)),
+        },
+    });
+    let write = |name: &str, text: String| {
+        let path = out.join(name);
+        write_atomically(&path, text.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))
+    };
+    write("run.json", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?)?;
+    let mut trips = String::from("vehicle,petrol,planned_depart_s,arrival_s,travel_time_s,co2_mg\n");
+    for t in &r.trips {
+        trips += &format!(
+            "{},{},{:.1},{:.1},{:.2},{:.1}\n",
+            t.vehicle,
+            t.petrol,
+            t.planned_depart_s,
+            t.arrival_s,
+            t.travel_time_s(),
+            t.co2_mg
+        );
+    }
+    write("trips.csv", trips)?;
+    let mut steps =
+        String::from("time_s,vehicles,advised,mean_speed_mps,petrol_co2_mg,collisions,r_eff,r_env,r_saf,r_omega\n");
+    for s in &r.step_records {
+        steps += &format!(
+            "{:.1},{},{},{:.4},{:.2},{},{:.6},{:.6},{},{:.6}\n",
+            s.time_s,
+            s.vehicles,
+            s.advised,
+            s.mean_speed_mps,
+            s.petrol_co2_mg,
+            s.collisions,
+            s.reward.efficiency,
+            s.reward.environment,
+            s.reward.safety,
+            s.reward_omega
+        );
+    }
+    write("steps.csv", steps)
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    (n > 0).then(|| sum / n as f64)
 }
 
 fn main() -> ExitCode {
