@@ -895,15 +895,17 @@ fn config_xml(spec: &ScenarioSpec, net: &str, routes: &str, sumo_seed: u32, prov
     out
 }
 
-/// Finds `sumo`: beside `netconvert` (see [`sumo_map::locate_netconvert`]).
-pub fn locate_sumo() -> Result<PathBuf, String> {
-    let netconvert = sumo_map::locate_netconvert().map_err(|e| e.to_string())?;
-    let sumo = netconvert.with_file_name(format!("sumo{}", std::env::consts::EXE_SUFFIX));
-    if sumo.is_file() {
-        Ok(sumo)
-    } else {
-        Err(format!("no sumo beside {}; {}", netconvert.display(), sumo_map::INSTALL_HINT))
+/// A command that runs `sumo` without TraCI (baselines, checks), found as the closed loop finds it
+/// ([`crate::traci::locate_sumo`]), with `SUMO_HOME` set when the environment lacks it.
+pub fn sumo_command() -> Result<std::process::Command, String> {
+    let binary = crate::traci::locate_sumo(false).map_err(|e| e.to_string())?;
+    let mut command = std::process::Command::new(&binary.program);
+    if std::env::var_os("SUMO_HOME").is_none()
+        && let Some(home) = &binary.home
+    {
+        command.env("SUMO_HOME", home);
     }
+    Ok(command)
 }
 
 /// One `<tripinfo>` record.

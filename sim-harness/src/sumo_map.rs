@@ -185,22 +185,40 @@ fn netconvert_name() -> String {
     format!("netconvert{}", std::env::consts::EXE_SUFFIX)
 }
 
-/// Finds `netconvert`: `$SUMO_HOME/bin`, then the `bin` of a virtual environment (`$VIRTUAL_ENV`, `.venv` in
-/// the current directory or one above it, this workspace's `.venv`), then `PATH`.
+/// Where SUMO's tools are looked for, in order: `$SUMO_HOME/bin`, then virtual environments
+/// (`$VIRTUAL_ENV`, `.venv` in the current directory or one above it, this workspace's `.venv`), then `PATH`.
+/// Shared by the `netconvert` and `sumo` lookups.
+#[derive(Clone, Debug, Default)]
+pub struct ToolSearch {
+    /// `$SUMO_HOME`.
+    pub sumo_home: Option<PathBuf>,
+    /// Virtual environments, most specific first.
+    pub venvs: Vec<PathBuf>,
+    /// `$PATH`.
+    pub path_var: Option<std::ffi::OsString>,
+}
+
+impl ToolSearch {
+    /// The search of this process's environment.
+    pub fn from_env() -> Self {
+        let mut venvs: Vec<PathBuf> = Vec::new();
+        if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
+            venvs.push(PathBuf::from(v));
+        }
+        if let Ok(cwd) = std::env::current_dir() {
+            venvs.extend(cwd.ancestors().map(|d| d.join(".venv")));
+        }
+        if let Some(workspace) = Path::new(env!("CARGO_MANIFEST_DIR")).parent() {
+            venvs.push(workspace.join(".venv"));
+        }
+        Self { sumo_home: std::env::var_os("SUMO_HOME").map(PathBuf::from), venvs, path_var: std::env::var_os("PATH") }
+    }
+}
+
+/// Finds `netconvert` (see [`ToolSearch`] for where).
 pub fn locate_netconvert() -> Result<PathBuf, SumoMapError> {
-    let sumo_home = std::env::var_os("SUMO_HOME").map(PathBuf::from);
-    let mut venvs: Vec<PathBuf> = Vec::new();
-    if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
-        venvs.push(PathBuf::from(v));
-    }
-    if let Ok(cwd) = std::env::current_dir() {
-        venvs.extend(cwd.ancestors().map(|d| d.join(".venv")));
-    }
-    if let Some(workspace) = Path::new(env!("CARGO_MANIFEST_DIR")).parent() {
-        venvs.push(workspace.join(".venv"));
-    }
-    let path_var = std::env::var_os("PATH");
-    locate_netconvert_in(sumo_home.as_deref(), &venvs, path_var.as_deref())
+    let search = ToolSearch::from_env();
+    locate_netconvert_in(search.sumo_home.as_deref(), &search.venvs, search.path_var.as_deref())
 }
 
 /// [`locate_netconvert`] with the environment given explicitly.

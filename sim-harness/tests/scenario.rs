@@ -40,8 +40,8 @@ impl Drop for Scratch {
     }
 }
 
-fn sumo() -> PathBuf {
-    scenario::locate_sumo().unwrap_or_else(|e| panic!("these tests need SUMO: {e}"))
+fn sumo() -> Command {
+    scenario::sumo_command().unwrap_or_else(|e| panic!("these tests need SUMO: {e}"))
 }
 
 /// Runs `sumo -c` on the generated configuration (plus `extra` options) and reads its tripinfo output.
@@ -51,12 +51,8 @@ fn run(files: &ScenarioFiles, extra: &[&str]) -> Vec<TripInfo> {
 
 /// [`run`], also returning what SUMO wrote to stderr (its warnings).
 fn run_with_log(files: &ScenarioFiles, extra: &[&str]) -> (Vec<TripInfo>, String) {
-    let output = Command::new(sumo())
-        .arg("-c")
-        .arg(&files.config)
-        .args(extra)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run sumo: {e}"));
+    let output =
+        sumo().arg("-c").arg(&files.config).args(extra).output().unwrap_or_else(|e| panic!("cannot run sumo: {e}"));
     assert!(
         output.status.success(),
         "sumo -c {} failed ({}):\n{}",

@@ -169,19 +169,8 @@ pub fn sumo_name(gui: bool) -> String {
 /// wrapper, which runs SUMO as a grandchild that killing the wrapper would orphan; a wrapper found on
 /// `PATH` is followed to its package the same way.
 pub fn locate_sumo(gui: bool) -> Result<SumoBinary> {
-    let sumo_home = std::env::var_os("SUMO_HOME").map(PathBuf::from);
-    let mut venvs: Vec<PathBuf> = Vec::new();
-    if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
-        venvs.push(PathBuf::from(v));
-    }
-    if let Ok(cwd) = std::env::current_dir() {
-        venvs.extend(cwd.ancestors().map(|d| d.join(".venv")));
-    }
-    if let Some(workspace) = Path::new(env!("CARGO_MANIFEST_DIR")).parent() {
-        venvs.push(workspace.join(".venv"));
-    }
-    let path_var = std::env::var_os("PATH");
-    locate_sumo_in(gui, sumo_home.as_deref(), &venvs, path_var.as_deref())
+    let search = crate::sumo_map::ToolSearch::from_env();
+    locate_sumo_in(gui, search.sumo_home.as_deref(), &search.venvs, search.path_var.as_deref())
 }
 
 /// [`locate_sumo`] with the environment given explicitly.
