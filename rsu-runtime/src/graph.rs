@@ -32,6 +32,10 @@ pub const VEHICLE_LENGTH_M: f32 = 5.0;
 pub const FOOTPRINT_HALF_LENGTH_M: f32 = 2.5;
 /// Footprint half-width, m (Mahalanobis covariance across the heading).
 pub const FOOTPRINT_HALF_WIDTH_M: f32 = 1.0;
+/// How far into the junction two movements from one approach lane still overlap, m: their centre-lines are
+/// less than a car width (2 m) apart for the first ≈ 5 m of a right turn (radius 5.6 m) and ≈ 6 m of a left
+/// turn (radius 8.8 m), so the follower keeps following its leader until then.
+pub const DIVERGE_M: f32 = 6.0;
 /// Added to the squared Mahalanobis distance so that `1/d` stays finite (≤ 10) for coincident vehicles.
 pub const MAHALANOBIS_EPSILON: f32 = 0.01;
 
@@ -269,8 +273,11 @@ pub fn relation_kind(map: &IntersectionMap, source: &Vehicle, target: &Vehicle) 
     let same_lane = if source.path == target.path {
         leads(source.s_m, target.s_m)
     } else if ps.approach == pt.approach {
-        // Both still on the shared approach lane: the follower's front and the leader's rear.
-        target.s_m < pt.entry_m && source.s_m - VEHICLE_LENGTH_M < ps.entry_m && leads(source.s_m, target.s_m)
+        // Both still on the shared lane, which extends DIVERGE_M into the junction: the follower's front and
+        // the leader's rear.
+        target.s_m < pt.entry_m + DIVERGE_M
+            && source.s_m - VEHICLE_LENGTH_M < ps.entry_m + DIVERGE_M
+            && leads(source.s_m, target.s_m)
     } else if ps.exit == pt.exit {
         // The leader has merged (its rear is past the merge point); the follower is behind along the exit.
         source.s_m - VEHICLE_LENGTH_M >= ps.exit_m && leads(source.s_m - ps.exit_m, target.s_m - pt.exit_m)
@@ -433,8 +440,12 @@ mod tests {
         assert_eq!(g.edges().len(), 1);
         assert_eq!(g.edges()[0].relation.kind(), RelationKind::SameLane);
         assert_eq!((g.edges()[0].source, g.edges()[0].target), (0, 1));
-        // Leader's rear past the stop line: the two movements have diverged.
-        let inside = Vehicle { s_m: 105.5, ..leader };
+        // Just inside the junction the lanes still overlap.
+        let entering = Vehicle { s_m: 100.0 + VEHICLE_LENGTH_M + 1.0, ..leader };
+        g.build(&map, &[entering, follower], 0.5).unwrap();
+        assert_eq!(g.edges().len(), 1);
+        // Leader's rear past the divergence: the two movements have separated.
+        let inside = Vehicle { s_m: 100.0 + DIVERGE_M + VEHICLE_LENGTH_M + 0.5, ..leader };
         g.build(&map, &[inside, follower], 0.5).unwrap();
         assert_eq!(g.edges().len(), 0);
     }

@@ -280,7 +280,7 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
         if self.config.shield {
             self.shield.check(self.map, &self.graph, &proposed, &mut verdicts);
         } else {
-            self.shield.clamp_only(self.graph.nodes().len(), &proposed, &mut verdicts);
+            self.shield.clamp_only(&self.graph, &proposed, &mut verdicts);
         }
         let valid_for_ms = self.config.advisory_valid_ms;
         for (node, verdict) in self.graph.nodes().iter().zip(verdicts.iter()) {

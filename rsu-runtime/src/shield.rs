@@ -12,7 +12,7 @@
 //! at `fallback_decel`, until no further vehicle fails (at most `N` rounds). NaN or infinite proposals
 //! never pass. Nothing allocates; the trajectories live in the shield (`N × (steps + 1)` floats).
 
-use crate::graph::{Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
+use crate::graph::{DIVERGE_M, Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
 use crate::map::IntersectionMap;
 use crate::message::LocalPlanningReason;
 
@@ -32,8 +32,10 @@ pub struct ShieldConfig {
     pub min_gap_m: f32,
     /// Deceleration assumed for a vehicle that plans locally, m/s² (positive).
     pub fallback_decel_mps2: f32,
-    /// Speed cap of the prediction, m/s.
+    /// Speed limit, m/s: no advisory takes a vehicle above it within one period, and predictions cap there.
     pub max_speed_mps: f32,
+    /// Decision period, s: how long one advisory acts before the next.
+    pub period_s: f32,
     /// Acceleration bounds: proposals are clamped into them.
     pub a_min_mps2: f32,
     /// Upper acceleration bound.
@@ -49,7 +51,8 @@ impl ShieldConfig {
             time_margin_s: 0.5,
             min_gap_m: 2.0,
             fallback_decel_mps2: 4.5,
-            max_speed_mps: speed_limit_mps * 1.2,
+            max_speed_mps: speed_limit_mps,
+            period_s: 0.1,
             a_min_mps2,
             a_max_mps2,
         }
@@ -104,15 +107,20 @@ impl<const N: usize> Shield<N> {
         }
     }
 
-    /// Only clamps `proposed` into the bounds (non-finite values become local planning), for the first `n`
-    /// slots; the rest are over capacity. What the RSU advertises with the shield switched off.
-    pub fn clamp_only(&self, n: usize, proposed: &[f32; N], verdicts: &mut [Verdict; N]) {
+    /// Only clamps `proposed` into the bounds (non-finite values become local planning), for the slots of
+    /// `graph`; the rest are over capacity. What the RSU advertises with the shield switched off.
+    ///
+    /// Besides `[a_min, a_max]`, an acceleration may not take a vehicle above the speed limit within one
+    /// period (a vehicle already above it is told to slow down, as hard as `a_min` allows).
+    pub fn clamp_only<const E: usize>(&self, graph: &Graph<N, E>, proposed: &[f32; N], verdicts: &mut [Verdict; N]) {
         let (lo, hi) = (self.config.a_min_mps2, self.config.a_max_mps2);
+        let nodes = graph.nodes();
         for (slot, (verdict, &a)) in verdicts.iter_mut().zip(proposed.iter()).enumerate() {
-            *verdict = if slot >= n {
+            *verdict = if slot >= nodes.len() {
                 Verdict::LocalPlanning(LocalPlanningReason::OverCapacity)
             } else if a.is_finite() {
-                Verdict::Advise(a.clamp(lo, hi))
+                let to_limit = (self.config.max_speed_mps - nodes[slot].vehicle.speed_mps) / self.config.period_s;
+                Verdict::Advise(a.min(to_limit).clamp(lo, hi))
             } else {
                 Verdict::LocalPlanning(LocalPlanningReason::InvalidPolicyOutput)
             };
@@ -128,7 +136,7 @@ impl<const N: usize> Shield<N> {
         verdicts: &mut [Verdict; N],
     ) {
         let nodes = graph.nodes();
-        self.clamp_only(nodes.len(), proposed, verdicts);
+        self.clamp_only(graph, proposed, verdicts);
         for (slot, node) in nodes.iter().enumerate() {
             let accel = if let Verdict::Advise(a) = verdicts[slot] { a } else { 0.0 };
             let mut trajectory = [0.0; HORIZON_STEPS + 1];
@@ -242,7 +250,7 @@ impl<const N: usize> Shield<N> {
         let follower_t = &self.proposed[follower];
         for leader_t in leader_paths {
             for (&sl, &sf) in leader_t.iter().zip(follower_t.iter()) {
-                if approach_only && sl - VEHICLE_LENGTH_M >= pl.entry_m {
+                if approach_only && sl - VEHICLE_LENGTH_M >= pl.entry_m + DIVERGE_M {
                     break; // the leader has turned off the shared approach lane
                 }
                 let gap = (sl - offset_l - VEHICLE_LENGTH_M) - (sf - offset_f);
@@ -348,6 +356,22 @@ mod tests {
         assert_eq!(verdicts[1], Verdict::LocalPlanning(LocalPlanningReason::InvalidPolicyOutput));
         assert_eq!(verdicts[2], Verdict::Advise(5.0));
         assert!(verdicts[3..].iter().all(|v| matches!(v, Verdict::LocalPlanning(_))));
+    }
+
+    #[test]
+    fn advice_never_exceeds_the_speed_limit() {
+        let map = IntersectionMap::paper();
+        let vs = [vehicle(1, 1, 20.0, 13.5), vehicle(2, 7, 20.0, 16.0)];
+        let mut g = G::new();
+        g.build(&map, &vs, 0.5).unwrap();
+        let mut verdicts = [Verdict::Advise(0.0); 8];
+        let mut proposed = [0.0; 8];
+        proposed[0] = 5.0;
+        proposed[1] = 1.0;
+        shield().check(&map, &g, &proposed, &mut verdicts);
+        // 13.5 m/s may gain at most 0.39 m/s in 0.1 s; 16 m/s must come down towards 13.89.
+        assert!(matches!(verdicts[0], Verdict::Advise(a) if (a - 3.9).abs() < 1e-4), "{:?}", verdicts[0]);
+        assert_eq!(verdicts[1], Verdict::Advise(-5.0));
     }
 
     #[test]
