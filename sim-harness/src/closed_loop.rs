@@ -59,6 +59,10 @@ pub struct StepRecord {
     pub mean_speed_mps: f64,
     /// CO₂ of petrol vehicles emitted in this step, mg.
     pub petrol_co2_mg: f64,
+    /// Petrol vehicles in the network (petrol vehicle-steps of this step).
+    pub petrol_vehicles: usize,
+    /// CO₂ of all vehicles emitted in this step, mg (electric ones emit 0).
+    pub co2_mg: f64,
     /// Collisions that started in this step.
     pub collisions: usize,
     /// Reward terms.
@@ -216,14 +220,18 @@ pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<Ru
         let mut by_number: HashMap<u32, (&str, f64)> = HashMap::new();
         let mut vehicle_steps = Vec::with_capacity(step.vehicles.len());
         let mut petrol_co2_mg = 0.0;
+        let mut co2_mg = 0.0;
+        let mut petrol_vehicles = 0;
         for (id, vars) in &step.vehicles {
             let Some(t) = tracked.get_mut(id) else { continue };
             let speed = vars.speed.unwrap_or(0.0);
             let co2 = vars.co2.unwrap_or(0.0);
             let petrol = t.planned.powertrain == scenario::Powertrain::Petrol;
             t.co2_mg += co2 * DT_S;
+            co2_mg += co2 * DT_S;
             if petrol {
                 petrol_co2_mg += co2 * DT_S;
+                petrol_vehicles += 1;
             }
             vehicle_steps.push(VehicleStep { speed_mps: speed, co2_mg_s: co2, petrol });
             by_number.insert(t.numeric_id, (id.as_str(), speed));
@@ -275,6 +283,8 @@ pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<Ru
             advised,
             mean_speed_mps: if n > 0 { vehicle_steps.iter().map(|v| v.speed_mps).sum::<f64>() / n as f64 } else { 0.0 },
             petrol_co2_mg,
+            petrol_vehicles,
+            co2_mg,
             collisions,
             reward,
             reward_omega: reward.scalarised(f64::from(config.omega)),

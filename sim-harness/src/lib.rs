@@ -1,8 +1,12 @@
 //! The harness's library half: what the `sim-harness` binary and the cross-crate tests share.
 #![deny(missing_docs)]
 
+pub mod baselines;
 pub mod closed_loop;
+pub mod eval;
 pub mod metrics;
+pub mod pareto;
+pub mod plots;
 pub mod scenario;
 pub mod scenes;
 pub mod sumo_map;

@@ -3,7 +3,9 @@
 //! - `weights`: copy the actor's parameters out of an ONNX file into the postcard blob that firmware embeds;
 //! - `golden-scenes`: write the golden input scenes, built by the Rust graph builder;
 //! - `infer`: run a policy on one recorded scene and print its actions as JSON;
-//! - `map`: build a scenario's SUMO network with netconvert and write its intersection map (postcard).
+//! - `map`: build a scenario's SUMO network with netconvert and write its intersection map (postcard);
+//! - `eval`: evaluate a policy over an ω sweep in real SUMO (Pareto fronts, hypervolumes, clusters, Δ_F trend);
+//! - `select`: pick the fairest Pareto policy of an evaluation report within CO₂ and speed limits.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -18,6 +20,7 @@ use rsu_runtime::tract::TractPolicy;
 use serde::Serialize;
 
 use sim_harness::closed_loop::{self, LoopConfig};
+use sim_harness::eval::{self, EvalConfig, EvalScenario};
 use sim_harness::scenario::ScenarioSpec;
 use sim_harness::scenes;
 use sim_harness::sumo_map::{self, Scenario};
@@ -145,6 +148,78 @@ enum Command {
         /// netconvert to run [default: $SUMO_HOME/bin, then a virtual environment's bin, then PATH].
         #[arg(long)]
         netconvert: Option<PathBuf>,
+    },
+    /// Evaluate a policy over an ω sweep in real SUMO; writes DIR/report.json, DIR/per_omega.csv and
+    /// DIR/front.csv, keeps each finished job in DIR/jobs/ and reuses it on rerun.
+    Eval {
+        /// Exported actor.
+        #[arg(long, default_value = "onnx/pareto.onnx")]
+        model: PathBuf,
+        /// `paper` (one continuous run per ω) or `reference` (K 4-vehicle episodes per ω).
+        #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
+        scenario: ScenarioName,
+        /// Number of ω values, linspace(0, 1, N).
+        #[arg(long, default_value_t = 11)]
+        omegas: usize,
+        /// Episodes per ω (reference scenario).
+        #[arg(long, default_value_t = 10, conflicts_with = "duration")]
+        episodes: usize,
+        /// Simulated seconds per ω (paper scenario).
+        #[arg(long, default_value_t = 300.0)]
+        duration: f64,
+        /// Experiment seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Inference backend.
+        #[arg(long, value_enum, default_value_t = Backend::Native)]
+        backend: Backend,
+        /// Safety shield.
+        #[arg(long, value_enum, default_value_t = OnOff::On)]
+        shield: OnOff,
+        /// Parallel SUMO runs.
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Output folder.
+        #[arg(long, default_value = "results/eval")]
+        out: PathBuf,
+        /// Keep each job's SUMO files (DIR/sumo/<job>).
+        #[arg(long)]
+        keep: bool,
+        /// Baselines to draw on the Pareto plot: a `baselines.json` written by `sim-harness baselines`.
+        #[arg(long)]
+        baselines: Option<PathBuf>,
+    },
+    /// Pick the fairest (smallest |Δ_F|) Pareto policy (paper definition) of an evaluation report whose mean
+    /// petrol CO₂ and mean speed meet the limits; exits 2 when none does.
+    Select {
+        /// `report.json` written by `eval`.
+        #[arg(long)]
+        report: PathBuf,
+        /// Largest mean petrol CO₂ rate, g/s.
+        #[arg(long)]
+        max_co2: f64,
+        /// Smallest mean speed, m/s.
+        #[arg(long)]
+        min_speed: f64,
+    },
+    /// Run the baselines (SUMO priority, all-way stop, actuated traffic light; FCFS reservations through the
+    /// RSU with the shield on), print a table and write DIR/baselines.json.
+    Baselines {
+        /// `paper` only (continuous demand).
+        #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
+        scenario: ScenarioName,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 600.0)]
+        duration: f64,
+        /// Experiment seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also run FCFS with the shield off.
+        #[arg(long)]
+        fcfs_no_shield: bool,
+        /// Output folder.
+        #[arg(long, default_value = "results/baselines")]
+        out: PathBuf,
     },
 }
 
@@ -274,6 +349,93 @@ fn run(cli: Cli) -> Result<(), String> {
             };
             println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
         }
+        Command::Eval {
+            model,
+            scenario,
+            omegas,
+            episodes,
+            duration,
+            seed,
+            backend,
+            shield,
+            jobs,
+            out,
+            keep,
+            baselines,
+        } => {
+            let baselines = read_baselines(baselines.as_deref())?;
+            let config = EvalConfig {
+                scenario: match scenario {
+                    ScenarioName::Paper => EvalScenario::Paper,
+                    ScenarioName::Reference => EvalScenario::Reference,
+                },
+                omegas,
+                episodes,
+                duration_s: duration,
+                seed,
+                backend: format!("{backend:?}").to_lowercase(),
+                model: model.display().to_string(),
+                shield: shield == OnOff::On,
+                jobs,
+                out_dir: out.clone(),
+                keep,
+            };
+            let report = match backend {
+                Backend::Native => {
+                    let file = OnnxFile::read(&model).map_err(|e| format!("{}: {e}", model.display()))?;
+                    let weights = file.weights().map_err(|e| format!("{}: {e}", model.display()))?;
+                    eval::run_eval(&config, || Ok(NativeActor::<N_MAX>::new(weights.view())))?
+                }
+                Backend::Tract => {
+                    // Fail early on a bad file rather than in every job.
+                    TractPolicy::from_path(&model).map_err(|e| format!("{}: {e}", model.display()))?;
+                    eval::run_eval(&config, || {
+                        TractPolicy::from_path(&model).map_err(|e| format!("{}: {e}", model.display()))
+                    })?
+                }
+            };
+            for plot in eval::write_plots(&out, &report, &baselines)? {
+                eprintln!("wrote {}", plot.display());
+            }
+            print_eval_summary(&report, &out);
+        }
+        Command::Select { report, max_co2, min_speed } => {
+            let pareto = eval::read_pareto_records(&report)?;
+            match eval::select(&pareto, max_co2, min_speed) {
+                Ok(selection) => {
+                    let r = &selection.record;
+                    println!(
+                        "selected ω = {:.4}: mean speed {}, mean petrol CO2 {}, Δ_F {}, mean travel time {}, {} collisions",
+                        r.omega,
+                        fmt_opt(r.mean_speed_mps, "m/s"),
+                        fmt_opt(r.mean_petrol_co2_g_s, "g/s"),
+                        fmt_opt(r.fairness_gap_s, "s"),
+                        fmt_opt(r.mean_travel_time_s, "s"),
+                        r.collisions
+                    );
+                    println!(
+                        "why: of {} Pareto policies, {} have mean petrol CO2 <= {max_co2} g/s and mean speed >= {min_speed} m/s; \
+                         this one has the smallest |Δ_F| among them",
+                        selection.considered, selection.qualified
+                    );
+                }
+                Err(none) => {
+                    eprintln!(
+                        "no Pareto policy of {} has mean petrol CO2 <= {max_co2} g/s and mean speed >= {min_speed} m/s",
+                        report.display()
+                    );
+                    if none.closest.is_empty() {
+                        eprintln!("(the report's Pareto front is empty)");
+                    } else {
+                        eprintln!("closest misses:");
+                    }
+                    for (r, why) in &none.closest {
+                        eprintln!("  ω = {:.4}: {why}", r.omega);
+                    }
+                    std::process::exit(2);
+                }
+            }
+        }
         Command::Map { scenario, out, net, scenarios, netconvert } => {
             let scenario = Scenario::from(scenario);
             let netconvert = match netconvert {
@@ -294,7 +456,62 @@ fn run(cli: Cli) -> Result<(), String> {
                 netconvert.display()
             );
         }
+        Command::Baselines { scenario, duration, seed, fcfs_no_shield, out } => {
+            run_baselines(scenario, duration, seed, fcfs_no_shield, &out)?;
+        }
     }
+    Ok(())
+}
+
+/// The `baselines` subcommand.
+fn run_baselines(
+    scenario: ScenarioName,
+    duration: f64,
+    seed: u64,
+    fcfs_no_shield: bool,
+    out: &std::path::Path,
+) -> Result<(), String> {
+    use sim_harness::baselines::{self, BaselineResult};
+    use sim_harness::scenario::JunctionControl;
+    if scenario != ScenarioName::Paper {
+        return Err("baselines need the paper's continuous demand (--scenario paper)".into());
+    }
+    if !(duration.is_finite() && duration > 0.0) {
+        return Err(format!("--duration must be a positive number of seconds, got {duration}"));
+    }
+    let spec = ScenarioSpec::paper().with_duration_s(duration);
+    let mut rows: Vec<BaselineResult> = Vec::new();
+    for control in [JunctionControl::Priority, JunctionControl::AllwayStop, JunctionControl::TrafficLightActuated] {
+        rows.push(baselines::run_sumo_baseline(control, &spec, seed, &out.join(control.name()))?);
+    }
+    rows.push(baselines::run_fcfs_baseline(&spec, seed, true, &out.join("fcfs"))?);
+    if fcfs_no_shield {
+        rows.push(baselines::run_fcfs_baseline(&spec, seed, false, &out.join("fcfs_no_shield"))?);
+    }
+    let f = |v: Option<f64>| v.map_or_else(|| "n/a".to_string(), |v| format!("{v:.2}"));
+    println!(
+        "{:<24} {:>6} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
+        "baseline", "trips", "mean TT", "p95 TT", "CO2/petrol", "petrol g/s", "v m/s", "Δ_F s", "collisions"
+    );
+    for r in &rows {
+        println!(
+            "{:<24} {:>6} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
+            r.name,
+            r.trips,
+            f(r.mean_travel_time_s),
+            f(r.p95_travel_time_s),
+            f(r.co2_per_petrol_trip_g),
+            f(r.mean_petrol_co2_g_s),
+            f(r.mean_speed_mps),
+            f(r.fairness_gap_s),
+            r.collisions
+        );
+    }
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let path = out.join("baselines.json");
+    let json = serde_json::to_string_pretty(&rows).map_err(|e| e.to_string())?;
+    write_atomically(&path, json.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))?;
+    eprintln!("wrote {}", path.display());
     Ok(())
 }
 
@@ -325,6 +542,43 @@ fn print_map_summary(scenario: Scenario, built: &sumo_map::SumoMap) {
         let kind = format!("{:?}", c.kind);
         println!("  {:>2} x {:>2}  {kind:<8}  s_a {:>7.2}  s_b {:>7.2}", c.path_a, c.path_b, c.s_a_m, c.s_b_m);
     }
+}
+
+fn print_eval_summary(report: &eval::Report, out: &std::path::Path) {
+    let front = &report.fronts.paper;
+    println!(
+        "{} ω, {} jobs run, {} reused, {:.1} s; paper front: {} policies, HV {:.4} (ref {:?}); reference front: {} policies, HV {:.4}",
+        report.records.len(),
+        report.jobs_run,
+        report.jobs_reused,
+        report.wall_s,
+        front.indices.len(),
+        front.hypervolume,
+        front.hv_reference,
+        report.fronts.reference.indices.len(),
+        report.fronts.reference.hypervolume
+    );
+    for (rank, &i) in front.indices.iter().enumerate() {
+        let r = &report.records[i];
+        let cluster = report.clusters.labels.get(rank).and_then(|&l| report.clusters.names.get(l));
+        println!(
+            "  ω {:.3}: speed {}, petrol CO2 {}, Δ_F {}, {} collisions [{}]",
+            r.omega,
+            fmt_opt(r.mean_speed_mps, "m/s"),
+            fmt_opt(r.mean_petrol_co2_g_s, "g/s"),
+            fmt_opt(r.fairness_gap_s, "s"),
+            r.collisions,
+            cluster.map_or("", String::as_str)
+        );
+    }
+    println!("wrote {}", out.join("report.json").display());
+}
+
+/// Reads a `baselines.json` (from `sim-harness baselines`), if one is given.
+fn read_baselines(path: Option<&std::path::Path>) -> Result<Vec<sim_harness::baselines::BaselineResult>, String> {
+    let Some(path) = path else { return Ok(Vec::new()) };
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| format!("{}: not a baselines.json: {e}", path.display()))
 }
 
 fn fmt_opt(value: Option<f64>, unit: &str) -> String {

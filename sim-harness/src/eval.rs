@@ -1,0 +1,966 @@
+//! Policy evaluation over an ω sweep (the paper's Sec. 4.3, the reference's §13): every (ω, episode) job in
+//! real SUMO through [`closed_loop::run`], on worker threads; per-ω metrics, Pareto fronts under two objective
+//! definitions, hypervolumes, K-means clusters of the front, the Δ_F trend over the Pareto policies and the
+//! Spearman ρ of speed and CO₂ with ω. Written atomically to `out_dir/report.json`, `per_omega.csv` and
+//! `front.csv`; each finished job is kept in `out_dir/jobs/<job>.json`, so a rerun resumes.
+//!
+//! Objective definitions (both maximised):
+//! - **paper**: x = mean speed over vehicle-steps (m/s), y = − mean CO₂ rate over **petrol** vehicle-steps (g/s),
+//!   the same petrol-only mean as `R_env`. Hypervolume reference point (0, −51.5 g/s), the physical point of the
+//!   reference's (0, −1.03) in 50 g/s units.
+//! - **reference** (§13.1): over the steps with vehicles, x = mean of the step's mean speed (m/s), y = − mean of the
+//!   step's all-vehicle mean CO₂ rate (mg/s) / 50 000; hypervolume reference point (0, −1.03).
+//!
+//! Means of the reward terms are over the steps with at least one vehicle (an empty network scores 0 anyway, and
+//! the reference records statistics only while vehicles exist). `Δ_F` is per trip over all trips of an ω
+//! (all its episodes pooled): mean petrol travel time minus mean electric travel time.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use rsu_runtime::graph::{E_MAX, N_MAX};
+use rsu_runtime::model::Policy;
+use rsu_runtime::onnx::write_atomically;
+use serde::{Deserialize, Serialize};
+
+use crate::closed_loop::{self, LoopConfig, RunResult};
+use crate::pareto::{self, Clustering, LinearFit, Point};
+use crate::scenario::{self, ScenarioSpec};
+use crate::sumo_map;
+
+/// Version of `report.json`'s layout.
+pub const REPORT_VERSION: u32 = 1;
+/// Version of the job files' layout (a file of another version is rerun).
+pub const JOB_VERSION: u32 = 1;
+/// The reference's CO₂ scale, mg/s.
+pub const REFERENCE_CO2_SCALE_MG_S: f64 = 50_000.0;
+/// Hypervolume reference point of the reference definition.
+pub const REFERENCE_HV_POINT: Point = (0.0, -1.03);
+/// Hypervolume reference point of the paper definition (m/s, g/s): the same physical point.
+pub const PAPER_HV_POINT: Point = (0.0, -1.03 * REFERENCE_CO2_SCALE_MG_S / 1000.0);
+/// Seed of the K-means++ initialisation.
+pub const KMEANS_SEED: u64 = 42;
+/// Step length of the closed loop, s.
+const DT_S: f64 = scenario::STEP_LENGTH_S;
+
+/// Which scenario to evaluate on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalScenario {
+    /// Continuous Poisson demand, one run of `duration_s` per ω.
+    Paper,
+    /// The reference's 4-vehicle episodes, `episodes` per ω.
+    Reference,
+}
+
+/// What to evaluate.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalConfig {
+    /// Scenario.
+    pub scenario: EvalScenario,
+    /// Number of ω values, `linspace(0, 1, omegas)`.
+    pub omegas: usize,
+    /// Episodes per ω (reference scenario; the paper scenario runs one per ω).
+    pub episodes: usize,
+    /// Simulated seconds per run (paper scenario).
+    pub duration_s: f64,
+    /// Experiment seed (the same demand for every ω).
+    pub seed: u64,
+    /// Label of the inference backend (recorded, and part of a job's identity).
+    pub backend: String,
+    /// Label of the model (recorded, and part of a job's identity).
+    pub model: String,
+    /// Safety shield on.
+    pub shield: bool,
+    /// Worker threads.
+    pub jobs: usize,
+    /// Output folder.
+    pub out_dir: PathBuf,
+    /// Keep each job's SUMO files.
+    pub keep: bool,
+}
+
+impl EvalConfig {
+    /// The ω values.
+    pub fn omega_values(&self) -> Vec<f32> {
+        match self.omegas {
+            0 => Vec::new(),
+            1 => vec![0.0],
+            n => (0..n).map(|i| i as f32 / (n - 1) as f32).collect(),
+        }
+    }
+
+    /// Episodes per ω actually run.
+    pub fn episodes_per_omega(&self) -> usize {
+        match self.scenario {
+            EvalScenario::Paper => 1,
+            EvalScenario::Reference => self.episodes,
+        }
+    }
+
+    /// The scenario spec.
+    pub fn spec(&self) -> ScenarioSpec {
+        match self.scenario {
+            EvalScenario::Paper => ScenarioSpec::paper().with_duration_s(self.duration_s),
+            EvalScenario::Reference => ScenarioSpec::reference(),
+        }
+    }
+
+    /// Seed of an episode.
+    pub fn episode_seed(&self, episode: usize) -> u64 {
+        match self.scenario {
+            EvalScenario::Paper => self.seed,
+            EvalScenario::Reference => scenario::episode_seed(self.seed, episode as u64),
+        }
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if self.omegas == 0 {
+            return Err("at least one ω is needed".into());
+        }
+        if self.episodes_per_omega() == 0 {
+            return Err("at least one episode per ω is needed".into());
+        }
+        if self.scenario == EvalScenario::Paper && !(self.duration_s.is_finite() && self.duration_s > 0.0) {
+            return Err(format!("duration must be a positive number of seconds, got {}", self.duration_s));
+        }
+        if self.jobs == 0 {
+            return Err("at least one worker is needed".into());
+        }
+        Ok(())
+    }
+}
+
+/// What identifies a job's result: a job file is reused only when all of it matches.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobKey {
+    /// Layout version.
+    pub version: u32,
+    /// Scenario.
+    pub scenario: EvalScenario,
+    /// ω.
+    pub omega: f32,
+    /// Episode index.
+    pub episode: usize,
+    /// Seed the episode ran with.
+    pub seed: u64,
+    /// Simulated steps.
+    pub horizon_steps: u32,
+    /// Shield.
+    pub shield: bool,
+    /// Backend label.
+    pub backend: String,
+    /// Model label.
+    pub model: String,
+}
+
+/// One finished trip, as the evaluation keeps it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TripSummary {
+    /// Petrol (true) or electric.
+    pub petrol: bool,
+    /// Travel time from planned departure, s.
+    pub travel_time_s: f64,
+    /// Route length over travel time, m/s (NaN-free: `None` without a known route length).
+    pub mean_speed_mps: Option<f64>,
+    /// CO₂ over the trip, g.
+    pub co2_g: f64,
+}
+
+/// Sums of one job, enough to pool jobs into per-ω means.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct JobResult {
+    /// Identity.
+    pub key: JobKey,
+    /// Steps simulated.
+    pub steps: usize,
+    /// Steps with at least one vehicle.
+    pub steps_with_vehicles: usize,
+    /// Vehicle-steps.
+    pub vehicle_steps: usize,
+    /// Σ speed over vehicle-steps, m/s.
+    pub speed_sum: f64,
+    /// Petrol vehicle-steps.
+    pub petrol_vehicle_steps: usize,
+    /// CO₂ of petrol vehicles, mg.
+    pub petrol_co2_mg: f64,
+    /// Σ over steps with vehicles of the step's mean speed, m/s.
+    pub step_mean_speed_sum: f64,
+    /// Σ over steps with vehicles of the step's all-vehicle mean CO₂ rate, mg/s.
+    pub step_mean_co2_mg_s_sum: f64,
+    /// Σ over steps with vehicles of `R_eff`, `R_env`, `R_saf`, `R_ω`.
+    pub reward_sums: [f64; 4],
+    /// Collision events.
+    pub collisions: usize,
+    /// Steps with a collision.
+    pub crash_steps: usize,
+    /// Finished trips.
+    pub trips: Vec<TripSummary>,
+    /// Wall time of the closed loop, s.
+    pub wall_s: f64,
+}
+
+impl JobResult {
+    /// Summarises a run. `route_length` gives a vehicle's route length, m.
+    pub fn from_run(key: JobKey, r: &RunResult, route_length: impl Fn(&str) -> Option<f64>) -> Self {
+        let mut j = JobResult {
+            key,
+            steps: r.steps,
+            steps_with_vehicles: 0,
+            vehicle_steps: 0,
+            speed_sum: 0.0,
+            petrol_vehicle_steps: 0,
+            petrol_co2_mg: 0.0,
+            step_mean_speed_sum: 0.0,
+            step_mean_co2_mg_s_sum: 0.0,
+            reward_sums: [0.0; 4],
+            collisions: r.collisions,
+            crash_steps: r.step_records.iter().filter(|s| s.collisions > 0).count(),
+            trips: Vec::new(),
+            wall_s: r.wall_s,
+        };
+        for s in r.step_records.iter().filter(|s| s.vehicles > 0) {
+            j.steps_with_vehicles += 1;
+            j.vehicle_steps += s.vehicles;
+            j.speed_sum += s.mean_speed_mps * s.vehicles as f64;
+            j.petrol_vehicle_steps += s.petrol_vehicles;
+            j.petrol_co2_mg += s.petrol_co2_mg;
+            j.step_mean_speed_sum += s.mean_speed_mps;
+            j.step_mean_co2_mg_s_sum += s.co2_mg / DT_S / s.vehicles as f64;
+            for (sum, v) in j.reward_sums.iter_mut().zip([
+                s.reward.efficiency,
+                s.reward.environment,
+                s.reward.safety,
+                s.reward_omega,
+            ]) {
+                *sum += v;
+            }
+        }
+        j.trips = r
+            .trips
+            .iter()
+            .map(|t| {
+                let tt = t.travel_time_s();
+                TripSummary {
+                    petrol: t.petrol,
+                    travel_time_s: tt,
+                    mean_speed_mps: route_length(&t.vehicle).filter(|_| tt > 0.0).map(|len| len / tt),
+                    co2_g: t.co2_mg / 1000.0,
+                }
+            })
+            .collect();
+        j
+    }
+}
+
+/// Per-ω results (all episodes of the ω pooled).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OmegaRecord {
+    /// Index in the sweep.
+    pub index: usize,
+    /// ω.
+    pub omega: f32,
+    /// Episodes pooled.
+    pub episodes: usize,
+    /// Mean speed over vehicle-steps, m/s.
+    pub mean_speed_mps: Option<f64>,
+    /// Mean CO₂ rate over petrol vehicle-steps, g/s (the paper's emission objective).
+    pub mean_petrol_co2_g_s: Option<f64>,
+    /// Reference definition: mean over steps with vehicles of the step's mean speed, m/s.
+    pub ref_mean_speed_mps: Option<f64>,
+    /// Reference definition: mean over steps with vehicles of the step's all-vehicle mean CO₂ rate, mg/s.
+    pub ref_mean_co2_mg_s: Option<f64>,
+    /// Mean `R_eff` over steps with vehicles.
+    pub mean_r_eff: Option<f64>,
+    /// Mean `R_env`.
+    pub mean_r_env: Option<f64>,
+    /// Mean `R_saf`.
+    pub mean_r_saf: Option<f64>,
+    /// Mean `R_ω`.
+    pub mean_r_omega: Option<f64>,
+    /// Collision events.
+    pub collisions: usize,
+    /// Steps with a collision.
+    pub crash_steps: usize,
+    /// Collision events per 1000 episodes.
+    pub crashes_per_1000_episodes: f64,
+    /// Finished trips.
+    pub trips: usize,
+    /// Petrol trips.
+    pub petrol_trips: usize,
+    /// Electric trips.
+    pub electric_trips: usize,
+    /// Mean travel time, s.
+    pub mean_travel_time_s: Option<f64>,
+    /// Mean CO₂ per petrol trip, g.
+    pub co2_per_petrol_trip_g: Option<f64>,
+    /// `Δ_F`, s (per trip).
+    pub fairness_gap_s: Option<f64>,
+    /// Per-trip mean speed (route length / travel time), m/s, for boxplots.
+    pub trip_mean_speeds_mps: Vec<f64>,
+    /// Per-trip CO₂, g (petrol trips; electric ones emit 0), for boxplots.
+    pub trip_co2_g: Vec<f64>,
+    /// Paper objective point (speed, −petrol CO₂ g/s).
+    pub paper_point: Option<Point>,
+    /// Reference objective point (speed, −CO₂ mg/s / 50 000).
+    pub reference_point: Option<Point>,
+}
+
+fn ratio(num: f64, den: usize) -> Option<f64> {
+    (den > 0).then(|| num / den as f64)
+}
+
+fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let (s, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    ratio(s, n)
+}
+
+impl OmegaRecord {
+    /// Pools the jobs of one ω.
+    pub fn pool(index: usize, omega: f32, jobs: &[&JobResult]) -> Self {
+        let sum = |f: fn(&JobResult) -> f64| jobs.iter().map(|j| f(j)).sum::<f64>();
+        let count = |f: fn(&JobResult) -> usize| jobs.iter().map(|j| f(j)).sum::<usize>();
+        let steps = count(|j| j.steps_with_vehicles);
+        let trips: Vec<&TripSummary> = jobs.iter().flat_map(|j| j.trips.iter()).collect();
+        let petrol_trips = trips.iter().filter(|t| t.petrol).count();
+        let mean_tt = |petrol: bool| mean(trips.iter().filter(|t| t.petrol == petrol).map(|t| t.travel_time_s));
+        let mean_speed_mps = ratio(sum(|j| j.speed_sum), count(|j| j.vehicle_steps));
+        let mean_petrol_co2_g_s = ratio(sum(|j| j.petrol_co2_mg) / 1000.0 / DT_S, count(|j| j.petrol_vehicle_steps));
+        let ref_mean_speed_mps = ratio(sum(|j| j.step_mean_speed_sum), steps);
+        let ref_mean_co2_mg_s = ratio(sum(|j| j.step_mean_co2_mg_s_sum), steps);
+        let reward = |k: usize| ratio(jobs.iter().map(|j| j.reward_sums[k]).sum::<f64>(), steps);
+        let collisions = count(|j| j.collisions);
+        OmegaRecord {
+            index,
+            omega,
+            episodes: jobs.len(),
+            mean_speed_mps,
+            mean_petrol_co2_g_s,
+            ref_mean_speed_mps,
+            ref_mean_co2_mg_s,
+            mean_r_eff: reward(0),
+            mean_r_env: reward(1),
+            mean_r_saf: reward(2),
+            mean_r_omega: reward(3),
+            collisions,
+            crash_steps: count(|j| j.crash_steps),
+            crashes_per_1000_episodes: ratio(collisions as f64 * 1000.0, jobs.len()).unwrap_or(0.0),
+            trips: trips.len(),
+            petrol_trips,
+            electric_trips: trips.len() - petrol_trips,
+            mean_travel_time_s: mean(trips.iter().map(|t| t.travel_time_s)),
+            co2_per_petrol_trip_g: mean(trips.iter().filter(|t| t.petrol).map(|t| t.co2_g)),
+            fairness_gap_s: mean_tt(true).zip(mean_tt(false)).map(|(p, e)| p - e),
+            trip_mean_speeds_mps: trips.iter().filter_map(|t| t.mean_speed_mps).collect(),
+            trip_co2_g: trips.iter().filter(|t| t.petrol).map(|t| t.co2_g).collect(),
+            paper_point: mean_speed_mps.zip(mean_petrol_co2_g_s).map(|(v, c)| (v, -c)),
+            reference_point: ref_mean_speed_mps.zip(ref_mean_co2_mg_s).map(|(v, c)| (v, -c / REFERENCE_CO2_SCALE_MG_S)),
+        }
+    }
+}
+
+/// A Pareto front under one objective definition.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Front {
+    /// Indices into the records, by efficiency descending.
+    pub indices: Vec<usize>,
+    /// Their ω.
+    pub omegas: Vec<f32>,
+    /// Their points.
+    pub points: Vec<Point>,
+    /// Hypervolume reference point.
+    pub hv_reference: Point,
+    /// Hypervolume.
+    pub hypervolume: f64,
+}
+
+impl Front {
+    fn of(records: &[OmegaRecord], point: fn(&OmegaRecord) -> Option<Point>, hv_reference: Point) -> Self {
+        let points: Vec<Point> = records.iter().map(|r| point(r).unwrap_or((f64::NAN, f64::NAN))).collect();
+        let indices = pareto::pareto_front(&points);
+        let front_points: Vec<Point> = indices.iter().map(|&i| points[i]).collect();
+        Front {
+            omegas: indices.iter().map(|&i| records[i].omega).collect(),
+            hypervolume: pareto::hypervolume_2d(&front_points, hv_reference),
+            points: front_points,
+            indices,
+            hv_reference,
+        }
+    }
+}
+
+/// Both fronts.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Fronts {
+    /// Paper definition (speed m/s, −petrol CO₂ g/s).
+    pub paper: Front,
+    /// Reference definition (speed m/s, −all-vehicle CO₂ / 50 g/s).
+    pub reference: Front,
+}
+
+/// One sample of the Δ_F trend.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BandPoint {
+    /// ω.
+    pub omega: f64,
+    /// Line.
+    pub fit: f64,
+    /// Lower end of the 95 % band of the mean.
+    pub lower: f64,
+    /// Upper end.
+    pub upper: f64,
+}
+
+/// Trends.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Fits {
+    /// Δ_F against ω over the paper front's policies.
+    pub fairness_vs_omega: Option<LinearFit>,
+    /// The line and its band at each of those ω.
+    pub fairness_band: Vec<BandPoint>,
+    /// Spearman ρ of mean speed with ω (all ω).
+    pub spearman_speed_omega: Option<f64>,
+    /// Spearman ρ of mean petrol CO₂ rate with ω (all ω).
+    pub spearman_co2_omega: Option<f64>,
+}
+
+/// `report.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Report {
+    /// [`REPORT_VERSION`].
+    pub report_version: u32,
+    /// What ran.
+    pub config: EvalConfig,
+    /// Per-ω records, in ω order.
+    pub records: Vec<OmegaRecord>,
+    /// Pareto fronts.
+    pub fronts: Fronts,
+    /// K-means (3 clusters) on the paper front's points, in front order.
+    pub clusters: Clustering,
+    /// Trends.
+    pub fits: Fits,
+    /// Wall time of this invocation, s.
+    pub wall_s: f64,
+    /// Jobs run by this invocation (the others were reused from job files).
+    pub jobs_run: usize,
+    /// Jobs reused.
+    pub jobs_reused: usize,
+}
+
+/// Builds the report from the per-ω records.
+pub fn analyse(
+    config: &EvalConfig,
+    records: Vec<OmegaRecord>,
+    wall_s: f64,
+    jobs_run: usize,
+    jobs_reused: usize,
+) -> Report {
+    let paper = Front::of(&records, |r| r.paper_point, PAPER_HV_POINT);
+    let reference = Front::of(&records, |r| r.reference_point, REFERENCE_HV_POINT);
+    let clusters = pareto::kmeans(&paper.points, 3, KMEANS_SEED);
+    let (xs, ys): (Vec<f64>, Vec<f64>) = paper
+        .indices
+        .iter()
+        .filter_map(|&i| records[i].fairness_gap_s.map(|f| (f64::from(records[i].omega), f)))
+        .unzip();
+    let fit = pareto::linear_fit_with_band(&xs, &ys);
+    let fairness_band = fit
+        .map(|f| {
+            let mut omegas = xs.clone();
+            omegas.sort_by(f64::total_cmp);
+            omegas
+                .into_iter()
+                .map(|w| BandPoint { omega: w, fit: f.at(w), lower: f.at(w) - f.band(w), upper: f.at(w) + f.band(w) })
+                .collect()
+        })
+        .unwrap_or_default();
+    let omegas: Vec<f64> = records.iter().map(|r| f64::from(r.omega)).collect();
+    let nan = |v: Option<f64>| v.unwrap_or(f64::NAN);
+    let speeds: Vec<f64> = records.iter().map(|r| nan(r.mean_speed_mps)).collect();
+    let co2: Vec<f64> = records.iter().map(|r| nan(r.mean_petrol_co2_g_s)).collect();
+    Report {
+        report_version: REPORT_VERSION,
+        config: config.clone(),
+        fits: Fits {
+            fairness_vs_omega: fit,
+            fairness_band,
+            spearman_speed_omega: pareto::spearman(&omegas, &speeds),
+            spearman_co2_omega: pareto::spearman(&omegas, &co2),
+        },
+        records,
+        fronts: Fronts { paper, reference },
+        clusters,
+        wall_s,
+        jobs_run,
+        jobs_reused,
+    }
+}
+
+fn job_name(omega_index: usize, episode: usize) -> String {
+    format!("w{omega_index:03}_e{episode:04}")
+}
+
+fn read_job(path: &Path, key: &JobKey) -> Option<JobResult> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let job: JobResult = serde_json::from_str(&text).ok()?;
+    (job.key == *key).then_some(job)
+}
+
+fn fmt_duration(s: f64) -> String {
+    if s >= 3600.0 {
+        format!("{}h{:02}m", (s / 3600.0) as u64, ((s % 3600.0) / 60.0) as u64)
+    } else if s >= 60.0 {
+        format!("{}m{:02}s", (s / 60.0) as u64, (s % 60.0) as u64)
+    } else {
+        format!("{s:.0}s")
+    }
+}
+
+/// Runs the sweep (resuming from job files), writes the report files and returns the report.
+///
+/// `make_policy` is called once per job, on the worker thread that runs it.
+pub fn run_eval<P, F>(config: &EvalConfig, make_policy: F) -> Result<Report, String>
+where
+    P: Policy<N_MAX, E_MAX>,
+    F: Fn() -> Result<P, String> + Sync,
+{
+    config.validate()?;
+    let started = Instant::now();
+    let spec = config.spec();
+    let jobs_dir = config.out_dir.join("jobs");
+    let sumo_dir = config.out_dir.join("sumo");
+    std::fs::create_dir_all(&jobs_dir).map_err(|e| format!("{}: {e}", jobs_dir.display()))?;
+    let net = spec.scenario.net(&spec.scenarios_dir);
+    let map = sumo_map::map_from_net_file(&net).map_err(|e| format!("{}: {e}", net.display()))?;
+    let path_length = |path: u8| map.map.path(path).map(|p| f64::from(p.length_m));
+
+    let omegas = config.omega_values();
+    let episodes = config.episodes_per_omega();
+    struct Job {
+        omega_index: usize,
+        episode: usize,
+        key: JobKey,
+        file: PathBuf,
+    }
+    let mut results: Vec<Option<JobResult>> = Vec::new();
+    let mut todo: Vec<Job> = Vec::new();
+    for (i, &omega) in omegas.iter().enumerate() {
+        for e in 0..episodes {
+            let key = JobKey {
+                version: JOB_VERSION,
+                scenario: config.scenario,
+                omega,
+                episode: e,
+                seed: config.episode_seed(e),
+                horizon_steps: spec.horizon_steps,
+                shield: config.shield,
+                backend: config.backend.clone(),
+                model: config.model.clone(),
+            };
+            let file = jobs_dir.join(format!("{}.json", job_name(i, e)));
+            let reused = read_job(&file, &key);
+            if reused.is_none() {
+                todo.push(Job { omega_index: i, episode: e, key, file });
+            }
+            results.push(reused);
+        }
+    }
+    let total = results.len();
+    let reused = total - todo.len();
+    if reused > 0 {
+        eprintln!("[eval] {reused} of {total} jobs reused from {}", jobs_dir.display());
+    }
+    let next = AtomicUsize::new(0);
+    let done = AtomicUsize::new(0);
+    let finished: Mutex<Vec<(usize, JobResult)>> = Mutex::new(Vec::new());
+    let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
+    let workers = config.jobs.min(todo.len()).max(1);
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            let builder = std::thread::Builder::new().name("eval-worker".into()).stack_size(64 << 20);
+            let spawned = builder.spawn_scoped(scope, || {
+                loop {
+                    let n = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(job) = todo.get(n) else { break };
+                    let name = job_name(job.omega_index, job.episode);
+                    let work_dir = sumo_dir.join(&name);
+                    let outcome = (|| -> Result<JobResult, String> {
+                        let loop_config = LoopConfig {
+                            spec: spec.clone(),
+                            seed: job.key.seed,
+                            omega: job.key.omega,
+                            shield: config.shield,
+                            work_dir: work_dir.clone(),
+                            gui: false,
+                        };
+                        let plan = scenario::plan(&spec, job.key.seed)?;
+                        let routes: HashMap<String, u8> = plan.into_iter().map(|v| (v.id, v.path)).collect();
+                        let result = closed_loop::run(&loop_config, make_policy()?)?;
+                        let summary = JobResult::from_run(job.key.clone(), &result, |id| {
+                            routes.get(id).and_then(|&p| path_length(p))
+                        });
+                        let json = serde_json::to_string(&summary).map_err(|e| e.to_string())?;
+                        drop(summary);
+                        write_atomically(&job.file, json.as_bytes())
+                            .map_err(|e| format!("writing {}: {e}", job.file.display()))?;
+                        if !config.keep {
+                            let _ = std::fs::remove_dir_all(&work_dir);
+                        }
+                        // Pool what the file holds (JSON floats need not round-trip to the last bit), so a
+                        // resumed run reports exactly what an uninterrupted one does.
+                        serde_json::from_str(&json).map_err(|e| format!("reading back {}: {e}", job.file.display()))
+                    })();
+                    let finished_now = done.fetch_add(1, Ordering::SeqCst) + 1;
+                    let elapsed = started.elapsed().as_secs_f64();
+                    let eta = elapsed / finished_now as f64 * (todo.len() - finished_now) as f64;
+                    match outcome {
+                        Ok(summary) => {
+                            eprintln!(
+                                "[eval] {}/{total} jobs (ω {:.3}, episode {}) in {}, ETA {}",
+                                reused + finished_now,
+                                job.key.omega,
+                                job.episode,
+                                fmt_duration(elapsed),
+                                fmt_duration(eta)
+                            );
+                            let index = job.omega_index * episodes + job.episode;
+                            finished.lock().unwrap_or_else(|e| e.into_inner()).push((index, summary));
+                        }
+                        Err(e) => {
+                            eprintln!("[eval] job {name} failed: {e}");
+                            errors.lock().unwrap_or_else(|e| e.into_inner()).push(format!("{name}: {e}"));
+                        }
+                    }
+                }
+            });
+            if let Err(e) = spawned {
+                errors.lock().unwrap_or_else(|e| e.into_inner()).push(format!("cannot start a worker: {e}"));
+            }
+        }
+    });
+    let errors = errors.into_inner().unwrap_or_else(|e| e.into_inner());
+    if !errors.is_empty() {
+        return Err(format!(
+            "{} of {} jobs failed (finished jobs are kept in {} and reused on rerun): {}",
+            errors.len(),
+            todo.len(),
+            jobs_dir.display(),
+            errors.join("; ")
+        ));
+    }
+    let jobs_run = todo.len();
+    for (index, summary) in finished.into_inner().unwrap_or_else(|e| e.into_inner()) {
+        results[index] = Some(summary);
+    }
+    let results: Vec<JobResult> = results.into_iter().collect::<Option<Vec<_>>>().ok_or("a job has no result")?;
+    if !config.keep {
+        // Removes the folder only when empty (other runs' kept files stay).
+        let _ = std::fs::remove_dir(&sumo_dir);
+    }
+    let records: Vec<OmegaRecord> = omegas
+        .iter()
+        .enumerate()
+        .map(|(i, &omega)| {
+            let jobs: Vec<&JobResult> = results[i * episodes..(i + 1) * episodes].iter().collect();
+            OmegaRecord::pool(i, omega, &jobs)
+        })
+        .collect();
+    let report = analyse(config, records, started.elapsed().as_secs_f64(), jobs_run, reused);
+    write_report(&config.out_dir, &report)?;
+    Ok(report)
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or_else(String::new, |v| format!("{v:.6}"))
+}
+
+/// Writes report.json, per_omega.csv and front.csv into `out`, each atomically.
+pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let write = |name: &str, text: String| {
+        let path = out.join(name);
+        write_atomically(&path, text.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))
+    };
+    write("report.json", serde_json::to_string_pretty(report).map_err(|e| e.to_string())?)?;
+    let on_front = |i: usize, f: &Front| f.indices.contains(&i);
+    let mut csv = String::from(
+        "omega,episodes,mean_speed_mps,mean_petrol_co2_g_s,ref_mean_speed_mps,ref_mean_co2_mg_s,r_eff,r_env,r_saf,\
+         r_omega,collisions,crashes_per_1000_episodes,trips,petrol_trips,electric_trips,mean_travel_time_s,\
+         co2_per_petrol_trip_g,fairness_gap_s,paper_front,reference_front\n",
+    );
+    for r in &report.records {
+        csv += &format!(
+            "{:.4},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{}\n",
+            r.omega,
+            r.episodes,
+            opt(r.mean_speed_mps),
+            opt(r.mean_petrol_co2_g_s),
+            opt(r.ref_mean_speed_mps),
+            opt(r.ref_mean_co2_mg_s),
+            opt(r.mean_r_eff),
+            opt(r.mean_r_env),
+            opt(r.mean_r_saf),
+            opt(r.mean_r_omega),
+            r.collisions,
+            r.crashes_per_1000_episodes,
+            r.trips,
+            r.petrol_trips,
+            r.electric_trips,
+            opt(r.mean_travel_time_s),
+            opt(r.co2_per_petrol_trip_g),
+            opt(r.fairness_gap_s),
+            on_front(r.index, &report.fronts.paper),
+            on_front(r.index, &report.fronts.reference),
+        );
+    }
+    write("per_omega.csv", csv)?;
+    let mut front = String::from("definition,rank,omega,efficiency,emission,cluster,fairness_gap_s\n");
+    for (name, f) in [("paper", &report.fronts.paper), ("reference", &report.fronts.reference)] {
+        for (rank, (&i, p)) in f.indices.iter().zip(&f.points).enumerate() {
+            let cluster = if name == "paper" {
+                report
+                    .clusters
+                    .labels
+                    .get(rank)
+                    .and_then(|&l| report.clusters.names.get(l))
+                    .cloned()
+                    .unwrap_or_default()
+            } else {
+                String::new()
+            };
+            front += &format!(
+                "{name},{rank},{:.4},{:.6},{:.6},{cluster},{}\n",
+                report.records[i].omega,
+                p.0,
+                p.1,
+                opt(report.records[i].fairness_gap_s)
+            );
+        }
+    }
+    write("front.csv", front)
+}
+
+/// The policy `select` picked.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Selection {
+    /// The record.
+    pub record: SelectRecord,
+    /// Pareto policies that met both limits.
+    pub qualified: usize,
+    /// Pareto policies considered.
+    pub considered: usize,
+}
+
+/// What `select` reads of a per-ω record.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+pub struct SelectRecord {
+    /// Index in the sweep.
+    pub index: usize,
+    /// ω.
+    pub omega: f32,
+    /// Mean speed, m/s.
+    pub mean_speed_mps: Option<f64>,
+    /// Mean petrol CO₂ rate, g/s.
+    pub mean_petrol_co2_g_s: Option<f64>,
+    /// Δ_F, s.
+    pub fairness_gap_s: Option<f64>,
+    /// Mean travel time, s.
+    #[serde(default)]
+    pub mean_travel_time_s: Option<f64>,
+    /// Collisions.
+    #[serde(default)]
+    pub collisions: usize,
+}
+
+#[derive(Deserialize)]
+struct SelectFront {
+    indices: Vec<usize>,
+}
+
+#[derive(Deserialize)]
+struct SelectFronts {
+    paper: SelectFront,
+}
+
+#[derive(Deserialize)]
+struct SelectReport {
+    report_version: u32,
+    records: Vec<SelectRecord>,
+    fronts: SelectFronts,
+}
+
+/// Why nothing qualified: the Pareto policies closest to the limits, closest first, each with what it misses.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NoneQualifies {
+    /// `(record, reason)`.
+    pub closest: Vec<(SelectRecord, String)>,
+}
+
+/// Reads the Pareto records (paper definition) of a report file.
+pub fn read_pareto_records(path: &Path) -> Result<Vec<SelectRecord>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let report: SelectReport =
+        serde_json::from_str(&text).map_err(|e| format!("{}: not an evaluation report: {e}", path.display()))?;
+    if report.report_version != REPORT_VERSION {
+        return Err(format!(
+            "{}: report_version {} (this build reads {REPORT_VERSION})",
+            path.display(),
+            report.report_version
+        ));
+    }
+    report
+        .fronts
+        .paper
+        .indices
+        .iter()
+        .map(|&i| {
+            report.records.iter().find(|r| r.index == i).cloned().ok_or_else(|| {
+                format!("{}: the paper front names record {i}, which the report does not have", path.display())
+            })
+        })
+        .collect()
+}
+
+/// The paper's rule: among `pareto` with mean petrol CO₂ ≤ `max_co2_g_s` and mean speed ≥ `min_speed_mps`, the
+/// one with the smallest |Δ_F| (ties: the lower ω). A policy without Δ_F does not qualify.
+pub fn select(pareto: &[SelectRecord], max_co2_g_s: f64, min_speed_mps: f64) -> Result<Selection, NoneQualifies> {
+    let misses = |r: &SelectRecord| -> (f64, Vec<String>) {
+        let mut why = Vec::new();
+        let mut distance = 0.0;
+        match r.mean_petrol_co2_g_s {
+            Some(c) if c <= max_co2_g_s => {}
+            Some(c) => {
+                distance += (c - max_co2_g_s) / max_co2_g_s.abs().max(1e-9);
+                why.push(format!("CO2 {c:.4} g/s > {max_co2_g_s} g/s"));
+            }
+            None => {
+                distance += f64::INFINITY;
+                why.push("no CO2 measured".into());
+            }
+        }
+        match r.mean_speed_mps {
+            Some(v) if v >= min_speed_mps => {}
+            Some(v) => {
+                distance += (min_speed_mps - v) / min_speed_mps.abs().max(1e-9);
+                why.push(format!("speed {v:.4} m/s < {min_speed_mps} m/s"));
+            }
+            None => {
+                distance += f64::INFINITY;
+                why.push("no speed measured".into());
+            }
+        }
+        if r.fairness_gap_s.is_none() {
+            why.push("no Δ_F (needs a petrol and an electric trip)".into());
+            distance += 1e6;
+        }
+        (distance, why)
+    };
+    let mut qualified: Vec<&SelectRecord> = pareto.iter().filter(|r| misses(r).1.is_empty()).collect();
+    qualified.sort_by(|a, b| {
+        let (fa, fb) =
+            (a.fairness_gap_s.unwrap_or(f64::INFINITY).abs(), b.fairness_gap_s.unwrap_or(f64::INFINITY).abs());
+        fa.total_cmp(&fb).then(a.omega.total_cmp(&b.omega))
+    });
+    match qualified.first() {
+        Some(best) => Ok(Selection { record: (*best).clone(), qualified: qualified.len(), considered: pareto.len() }),
+        None => {
+            let mut closest: Vec<(f64, SelectRecord, String)> = pareto
+                .iter()
+                .map(|r| {
+                    let (d, why) = misses(r);
+                    (d, r.clone(), why.join(", "))
+                })
+                .collect();
+            closest.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.omega.total_cmp(&b.1.omega)));
+            Err(NoneQualifies { closest: closest.into_iter().take(3).map(|(_, r, why)| (r, why)).collect() })
+        }
+    }
+}
+
+/// The report's plots, written beside it as SVG: the Pareto front (paper objectives) with its K-means groups
+/// and the baselines on the same axes, speed and CO₂ boxplots per Pareto policy, and `Δ_F` per Pareto
+/// policy with its linear fit and 95 % band. Returns the files written.
+pub fn write_plots(
+    out: &Path,
+    report: &Report,
+    baselines: &[crate::baselines::BaselineResult],
+) -> Result<Vec<PathBuf>, String> {
+    use crate::plots::{self, BoxGroup, LabelledPoint, ParetoPoint};
+    let front = &report.fronts.paper;
+    let points: Vec<ParetoPoint> = report
+        .records
+        .iter()
+        .filter_map(|r| {
+            let (speed, minus_co2) = r.paper_point?;
+            let slot = front.indices.iter().position(|&i| i == r.index);
+            Some(ParetoPoint {
+                x: speed,
+                y: -minus_co2,
+                omega: f64::from(r.omega),
+                cluster: slot.and_then(|k| report.clusters.labels.get(k).copied()),
+                on_front: slot.is_some(),
+            })
+        })
+        .collect();
+    let names: Vec<&str> = report.clusters.names.iter().map(String::as_str).collect();
+    let baseline_points: Vec<LabelledPoint> = baselines
+        .iter()
+        .filter_map(|b| Some(LabelledPoint { x: b.mean_speed_mps?, y: b.mean_petrol_co2_g_s?, label: b.name.clone() }))
+        .collect();
+    // Pareto policies in ascending ω, as the paper's figures order them.
+    let mut pareto: Vec<&OmegaRecord> = front.indices.iter().map(|&i| &report.records[i]).collect();
+    pareto.sort_by(|a, b| a.omega.total_cmp(&b.omega));
+    let label = |r: &OmegaRecord| format!("ω={:.2}", r.omega);
+    let groups = |values: fn(&OmegaRecord) -> &Vec<f64>| -> Vec<BoxGroup> {
+        pareto.iter().map(|r| BoxGroup { label: label(r), values: values(r).clone(), colour_key: None }).collect()
+    };
+    let fairness: Vec<&&OmegaRecord> = pareto.iter().filter(|r| r.fairness_gap_s.is_some()).collect();
+    let xs: Vec<f64> = fairness.iter().map(|r| f64::from(r.omega)).collect();
+    let ys: Vec<f64> = fairness.iter().filter_map(|r| r.fairness_gap_s).collect();
+    let band: Vec<(f64, f64, f64)> = report.fits.fairness_band.iter().map(|b| (b.omega, b.lower, b.upper)).collect();
+    let fit = report.fits.fairness_vs_omega.as_ref().map(|f| (f.slope, f.intercept));
+    let svgs = [
+        (
+            "pareto.svg",
+            plots::pareto_svg(
+                "Pareto front over ω (K-means groups) and baselines",
+                "mean speed [m/s]",
+                "mean petrol CO₂ [g/s]",
+                &points,
+                &names,
+                &baseline_points,
+            ),
+        ),
+        (
+            "boxplot_speed.svg",
+            plots::boxplot_svg("Speed per trip, Pareto policies", "m/s", &groups(|r| &r.trip_mean_speeds_mps)),
+        ),
+        (
+            "boxplot_co2.svg",
+            plots::boxplot_svg("CO₂ per petrol trip, Pareto policies", "g", &groups(|r| &r.trip_co2_g)),
+        ),
+        (
+            "fairness.svg",
+            plots::fit_svg(
+                "Δ_F (petrol − electric mean travel time) per Pareto policy",
+                "ω",
+                "Δ_F [s]",
+                &xs,
+                &ys,
+                &[],
+                fit,
+                (!band.is_empty()).then_some(&band[..]),
+            ),
+        ),
+    ];
+    let mut written = Vec::new();
+    for (name, svg) in svgs {
+        let path = out.join(name);
+        plots::write_svg(&path, &svg).map_err(|e| format!("writing {}: {e}", path.display()))?;
+        written.push(path);
+    }
+    Ok(written)
+}

@@ -1,0 +1,167 @@
+//! The ω-sweep evaluation against real SUMO (tiny), its resume from job files, and `select`'s rule.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use rsu_runtime::graph::N_MAX;
+use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
+use sim_harness::eval::{self, EvalConfig, EvalScenario, Report};
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rsu-eval-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn tiny_config(out_dir: &Path) -> EvalConfig {
+    EvalConfig {
+        scenario: EvalScenario::Paper,
+        omegas: 3,
+        episodes: 1,
+        duration_s: 30.0,
+        seed: 3,
+        backend: "native".into(),
+        model: "embedded".into(),
+        shield: true,
+        jobs: 2,
+        out_dir: out_dir.to_path_buf(),
+        keep: false,
+    }
+}
+
+fn job_mtimes(dir: &Path) -> Vec<(PathBuf, std::time::SystemTime)> {
+    let mut files: Vec<_> = std::fs::read_dir(dir.join("jobs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .map(|p| {
+            let t = std::fs::metadata(&p).unwrap().modified().unwrap();
+            (p, t)
+        })
+        .collect();
+    files.sort();
+    files
+}
+
+#[test]
+fn tiny_paper_sweep_writes_a_report_and_resumes() {
+    let dir = temp_dir("sweep");
+    let config = tiny_config(&dir);
+    let policy = || Ok(NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view()));
+    let report = eval::run_eval(&config, policy).expect("evaluation runs");
+    assert_eq!(report.jobs_run, 3);
+
+    let text = std::fs::read_to_string(dir.join("report.json")).expect("report.json written");
+    let parsed: serde_json::Value = serde_json::from_str(&text).expect("report.json parses");
+    assert_eq!(parsed["report_version"], 1);
+    let records = parsed["records"].as_array().unwrap();
+    assert_eq!(records.len(), 3);
+    assert_eq!(records[1]["omega"], 0.5);
+    for r in records {
+        assert!(r["mean_speed_mps"].as_f64().unwrap() > 0.0);
+        assert!(r["mean_petrol_co2_g_s"].as_f64().unwrap() > 0.0);
+        assert!(r["trips"].as_u64().unwrap() > 0);
+    }
+    let _: Report = serde_json::from_str(&text).expect("report.json reads back as a Report");
+    assert!(!report.fronts.paper.indices.is_empty(), "empty paper front");
+    assert!(!report.fronts.reference.indices.is_empty(), "empty reference front");
+    assert!(report.fronts.paper.hypervolume >= 0.0 && report.fronts.reference.hypervolume >= 0.0);
+    assert_eq!(report.clusters.labels.len(), report.fronts.paper.indices.len());
+    let per_omega = std::fs::read_to_string(dir.join("per_omega.csv")).unwrap();
+    assert_eq!(per_omega.lines().count(), 4);
+    let front = std::fs::read_to_string(dir.join("front.csv")).unwrap();
+    assert!(front.lines().any(|l| l.starts_with("paper,0,")));
+    assert!(!dir.join("sumo").exists(), "SUMO files are deleted without --keep");
+
+    // Rerun: every job comes from its file, none is rewritten, the report is the same.
+    let before = job_mtimes(&dir);
+    assert_eq!(before.len(), 3);
+    let again = eval::run_eval(&config, || -> Result<NativeActor<'static, N_MAX>, String> {
+        Err("no job should need a policy on rerun".into())
+    })
+    .expect("rerun reuses the job files");
+    assert_eq!((again.jobs_run, again.jobs_reused), (0, 3));
+    assert_eq!(job_mtimes(&dir), before);
+    assert_eq!(again.records, report.records);
+
+    // A job file of another configuration (here: more ω, so ω index 1 is 1/3, not 1/2) is not reused.
+    let more = EvalConfig { omegas: 4, ..config };
+    let partial = eval::run_eval(&more, policy).expect("evaluation with 4 ω runs");
+    assert_eq!((partial.jobs_run, partial.jobs_reused), (3, 1), "only ω = 0 matches its old job file");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn write_report(dir: &Path) -> PathBuf {
+    // Four ω; the paper front holds records 3, 2, 1 (record 0 is dominated).
+    let record = |index: usize, omega: f64, speed: f64, co2: f64, gap: Option<f64>| {
+        serde_json::json!({
+            "index": index, "omega": omega, "mean_speed_mps": speed, "mean_petrol_co2_g_s": co2,
+            "fairness_gap_s": gap, "mean_travel_time_s": 20.0, "collisions": 0
+        })
+    };
+    let report = serde_json::json!({
+        "report_version": 1,
+        "records": [
+            record(0, 0.0, 8.0, 3.0, Some(0.1)),
+            record(1, 1.0 / 3.0, 9.0, 2.0, Some(-3.0)),
+            record(2, 2.0 / 3.0, 11.0, 2.5, Some(1.5)),
+            record(3, 1.0, 12.0, 3.5, Some(0.5)),
+        ],
+        "fronts": { "paper": { "indices": [3, 2, 1] } }
+    });
+    let path = dir.join("report.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&report).unwrap()).unwrap();
+    path
+}
+
+fn select(report: &Path, max_co2: &str, min_speed: &str) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+        .args(["select", "--report"])
+        .arg(report)
+        .args(["--max-co2", max_co2, "--min-speed", min_speed])
+        .output()
+        .expect("sim-harness runs")
+}
+
+#[test]
+fn select_picks_the_fairest_qualifying_pareto_policy() {
+    let dir = temp_dir("select");
+    let report = write_report(&dir);
+
+    // CO₂ ≤ 3.6, speed ≥ 8.5: records 1, 2, 3 qualify; |Δ_F| 3.0, 1.5, 0.5 → ω = 1 (record 0's 0.1 is off-front).
+    let out = select(&report, "3.6", "8.5");
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("selected ω = 1.0000"), "{stdout}");
+    assert!(stdout.contains("3 Pareto policies, 3 have"), "{stdout}");
+
+    // CO₂ ≤ 3.0: record 3 drops out; |Δ_F| 1.5 < 3.0 → ω = 2/3.
+    let out = select(&report, "3.0", "8.5");
+    assert_eq!(out.status.code(), Some(0));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("selected ω = 0.6667"));
+
+    // The library agrees.
+    let pareto = eval::read_pareto_records(&report).unwrap();
+    assert_eq!(eval::select(&pareto, 3.0, 8.5).unwrap().record.index, 2);
+
+    // Nothing qualifies: exit 2, closest misses named.
+    let out = select(&report, "1.0", "13.0");
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("no Pareto policy"), "{stderr}");
+    assert!(stderr.contains("closest misses") && stderr.contains("CO2") && stderr.contains("speed"), "{stderr}");
+    let none = eval::select(&pareto, 1.0, 13.0).unwrap_err();
+    assert_eq!(none.closest.len(), 3);
+
+    // Missing or bad report: exit 1 with a clear message.
+    let out = select(&dir.join("missing.json"), "3", "8");
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.json"));
+    let bad = dir.join("bad.json");
+    std::fs::write(&bad, "{\"hello\": 1}").unwrap();
+    let out = select(&bad, "3", "8");
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not an evaluation report"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
