@@ -5,11 +5,19 @@
 //! → shield → accelerations applied with speed mode 32 and `setSpeed(v + a·dt)`. Vehicles advised to plan
 //! locally, or beyond the RSU's capacity, get SUMO's own safe driving back (speed mode 31, speed released).
 //! The step's reward terms and every trip's travel time and CO₂ are recorded through [`crate::metrics`].
+//!
+//! The loop is an [`Env`] stepped in two phases, *advance* (SUMO steps, reports reach the RSU, the step's reward
+//! is computed) and *decide* (the RSU builds its graph, infers, shields and the advisories become TraCI
+//! commands). [`run`] alternates them with a built-in policy; a learner drives the same `Env` through
+//! [`Env::reset`] and [`Env::step`] with its accelerations in an [`ExternalActions`] policy, so training sees
+//! exactly the graph, shield, reward and metrics code of deployment (`sim-harness serve`, `PROTOCOL.md`).
 
+use std::cell::RefCell;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::rc::Rc;
 
-use rsu_runtime::graph::{E_MAX, N_MAX};
+use rsu_runtime::graph::{E_MAX, Graph, N_MAX};
 use rsu_runtime::map::IntersectionMap;
 use rsu_runtime::message::{
     AdvisoryKind, MAX_COBS_FRAME_LEN, Message, Powertrain, VehicleReport, decode_cobs_frame, encode_cobs_frame,
@@ -17,17 +25,17 @@ use rsu_runtime::message::{
 };
 use rsu_runtime::model::Policy;
 use rsu_runtime::rsu::{Rsu, RsuConfig};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::metrics::{Reward, Trip, VehicleStep, fairness_gap};
-use crate::scenario::{self, PlannedVehicle, ScenarioSpec};
-use crate::sumo_map;
+use crate::scenario::{self, PlannedVehicle, ScenarioFiles, ScenarioSpec};
+use crate::sumo_map::{self, SumoMap};
 use crate::traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, SPEED_MODE_DEFAULT, StepBatch, Sumo, VEHICLE_VARS};
 
 /// Vehicles the RSU tracks beyond the `N_MAX` it controls.
 const TRACKED: usize = 128;
 /// Step length, s.
-const DT_S: f64 = 0.1;
+pub const DT_S: f64 = 0.1;
 
 /// What to run.
 #[derive(Clone, Debug)]
@@ -147,66 +155,161 @@ struct Tracked {
     co2_mg: f64,
 }
 
-/// Runs one closed-loop simulation with `policy`.
-pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<RunResult, String> {
-    std::fs::create_dir_all(&config.work_dir).map_err(|e| format!("{}: {e}", config.work_dir.display()))?;
-    let files = scenario::write(&config.spec, config.seed, &config.work_dir)?;
-    let sumo_map = sumo_map::map_from_net_file(&files.net).map_err(|e| e.to_string())?;
-    let map: &IntersectionMap = &sumo_map.map;
-    let offsets = LaneOffsets::from_net(&files.net, &sumo_map.lanes)?;
-    let plan: HashMap<String, PlannedVehicle> = files.vehicles.iter().map(|v| (v.id.clone(), v.clone())).collect();
-    let speed_limit = f64::from(map.speed_limit_mps());
+/// A scenario written to disk and everything the loop derives from it once (map, lane offsets, plan).
+/// An [`Env`] borrows it: the RSU holds a reference to its map.
+pub struct Prepared {
+    files: ScenarioFiles,
+    sumo_map: SumoMap,
+    offsets: LaneOffsets,
+    plan: HashMap<String, PlannedVehicle>,
+    speed_limit: f64,
+    work_dir: PathBuf,
+    gui: bool,
+}
 
-    let launch = LaunchConfig { gui: config.gui, ..LaunchConfig::new() }
-        .arg("-c")
-        .arg(files.config.as_os_str())
-        .arg("--log")
-        .arg(config.work_dir.join("sumo.log").as_os_str());
-    let mut sumo = Sumo::launch(&launch).map_err(|e| format!("starting SUMO: {e}"))?;
-    sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, VEHICLE_VARS).map_err(|e| e.to_string())?;
-    {
-        use crate::traci::ids::simulation as sim;
-        sumo.subscribe_simulation(&[sim::DEPARTED_IDS, sim::ARRIVED_IDS, sim::COLLIDING_VEHICLES_IDS, sim::COLLISIONS])
-            .map_err(|e| e.to_string())?;
+impl Prepared {
+    /// Writes `config`'s scenario into its work folder and reads the map back from the network.
+    pub fn new(config: &LoopConfig) -> Result<Self, String> {
+        std::fs::create_dir_all(&config.work_dir).map_err(|e| format!("{}: {e}", config.work_dir.display()))?;
+        let files = scenario::write(&config.spec, config.seed, &config.work_dir)?;
+        let sumo_map = sumo_map::map_from_net_file(&files.net).map_err(|e| e.to_string())?;
+        let offsets = LaneOffsets::from_net(&files.net, &sumo_map.lanes)?;
+        let plan: HashMap<String, PlannedVehicle> = files.vehicles.iter().map(|v| (v.id.clone(), v.clone())).collect();
+        let speed_limit = f64::from(sumo_map.map.speed_limit_mps());
+        Ok(Self { files, sumo_map, offsets, plan, speed_limit, work_dir: config.work_dir.clone(), gui: config.gui })
     }
 
-    let rsu_config = RsuConfig { omega: config.omega, shield: config.shield, ..RsuConfig::default() };
-    let mut rsu: Box<Rsu<'_, P, N_MAX, E_MAX, TRACKED>> = Box::new(Rsu::new(map, policy, rsu_config, &[]));
-    let mut tracked: BTreeMap<String, Tracked> = BTreeMap::new();
-    let mut next_id = 1u32;
-    let mut batch = StepBatch::new();
-    let mut result = RunResult {
-        omega: config.omega,
-        shield: config.shield,
-        steps: 0,
-        collisions: 0,
-        trips: Vec::new(),
-        step_records: Vec::new(),
-        tripinfo: files.tripinfo.clone(),
-        wall_s: 0.0,
-    };
-    let steps = (files.end_s / DT_S).round() as usize;
-    let started = std::time::Instant::now();
-    let mut frame = [0u8; MAX_COBS_FRAME_LEN];
-    for _ in 0..steps {
-        let step = sumo.step(&mut batch).map_err(|e| format!("SUMO step failed: {e}"))?;
-        batch.clear();
-        result.steps += 1;
+    /// The generated files.
+    pub fn files(&self) -> &ScenarioFiles {
+        &self.files
+    }
+
+    /// The RSU's map of the network.
+    pub fn map(&self) -> &IntersectionMap {
+        &self.sumo_map.map
+    }
+
+    /// Simulation steps of the scenario.
+    pub fn steps(&self) -> usize {
+        (self.files.end_s / DT_S).round() as usize
+    }
+}
+
+/// What one SUMO step measured (the *advance* phase).
+struct Advanced {
+    time_s: f64,
+    vehicles: usize,
+    mean_speed_mps: f64,
+    petrol_co2_mg: f64,
+    petrol_vehicles: usize,
+    co2_mg: f64,
+    collisions: usize,
+    arrivals: usize,
+    reward: Reward,
+}
+
+/// The advisories one decision turned into TraCI commands (the *decide* phase).
+#[derive(Default)]
+struct Decided {
+    advised: usize,
+    local_planning: usize,
+}
+
+/// The loop's state between steps: SUMO, the RSU and the bookkeeping of vehicles and trips.
+struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
+    prepared: &'s Prepared,
+    omega: f32,
+    sumo: Option<Sumo>,
+    rsu: Box<Rsu<'s, P, N_MAX, E_MAX, TRACKED>>,
+    tracked: BTreeMap<String, Tracked>,
+    next_id: u32,
+    departed: usize,
+    batch: StepBatch,
+    frame: [u8; MAX_COBS_FRAME_LEN],
+    /// RSU vehicle number → (SUMO id, speed) of the vehicles reported in the last step.
+    by_number: HashMap<u32, (String, f64)>,
+    now_ms: u64,
+    time_s: f64,
+    result: RunResult,
+    started: std::time::Instant,
+}
+
+impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
+    fn start(prepared: &'s Prepared, config: &LoopConfig, policy: P) -> Result<Self, String> {
+        let launch = LaunchConfig { gui: prepared.gui, ..LaunchConfig::new() }
+            .arg("-c")
+            .arg(prepared.files.config.as_os_str())
+            .arg("--log")
+            .arg(prepared.work_dir.join("sumo.log").as_os_str());
+        let mut sumo = Sumo::launch(&launch).map_err(|e| format!("starting SUMO: {e}"))?;
+        sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, VEHICLE_VARS).map_err(|e| e.to_string())?;
+        {
+            use crate::traci::ids::simulation as sim;
+            sumo.subscribe_simulation(&[
+                sim::DEPARTED_IDS,
+                sim::ARRIVED_IDS,
+                sim::COLLIDING_VEHICLES_IDS,
+                sim::COLLISIONS,
+            ])
+            .map_err(|e| e.to_string())?;
+        }
+        let rsu_config = RsuConfig { omega: config.omega, shield: config.shield, ..RsuConfig::default() };
+        let rsu = Box::new(Rsu::new(prepared.map(), policy, rsu_config, &[]));
+        Ok(Self {
+            prepared,
+            omega: config.omega,
+            sumo: Some(sumo),
+            rsu,
+            tracked: BTreeMap::new(),
+            next_id: 1,
+            departed: 0,
+            batch: StepBatch::new(),
+            frame: [0u8; MAX_COBS_FRAME_LEN],
+            by_number: HashMap::new(),
+            now_ms: 0,
+            time_s: 0.0,
+            result: RunResult {
+                omega: config.omega,
+                shield: config.shield,
+                steps: 0,
+                collisions: 0,
+                trips: Vec::new(),
+                step_records: Vec::new(),
+                tripinfo: prepared.files.tripinfo.clone(),
+                wall_s: 0.0,
+            },
+            started: std::time::Instant::now(),
+        })
+    }
+
+    /// SUMO steps (applying the commands of the last decision), the vehicles' reports reach the RSU through the
+    /// wire format and its own decoder, and the step's reward is computed.
+    fn advance(&mut self) -> Result<Advanced, String> {
+        let sumo = self.sumo.as_mut().ok_or("the episode is over")?;
+        let step = sumo.step(&mut self.batch).map_err(|e| format!("SUMO step failed: {e}"))?;
+        self.batch.clear();
+        self.result.steps += 1;
         let now_ms = (step.time * 1000.0).round() as u64;
+        self.now_ms = now_ms;
+        self.time_s = step.time;
         let collided: std::collections::HashSet<&str> = step.colliding.iter().map(String::as_str).collect();
         for id in &step.departed {
-            if let Some(planned) = plan.get(id) {
-                tracked.insert(id.clone(), Tracked { planned: planned.clone(), numeric_id: next_id, co2_mg: 0.0 });
-                next_id += 1;
+            if let Some(planned) = self.prepared.plan.get(id) {
+                let t = Tracked { planned: planned.clone(), numeric_id: self.next_id, co2_mg: 0.0 };
+                self.tracked.insert(id.clone(), t);
+                self.next_id += 1;
+                self.departed += 1;
             }
             // Speed mode 32: every SUMO check off, the RSU (or the vehicle's own planner) is in charge.
-            batch.set_speed_mode(id, SPEED_MODE_ALL_CHECKS_OFF).set_lane_change_mode(id, 0);
+            self.batch.set_speed_mode(id, SPEED_MODE_ALL_CHECKS_OFF).set_lane_change_mode(id, 0);
         }
+        let mut arrivals = 0;
         for id in &step.arrived {
-            if let Some(t) = tracked.remove(id)
+            if let Some(t) = self.tracked.remove(id)
                 && !collided.contains(id.as_str())
             {
-                result.trips.push(Trip {
+                arrivals += 1;
+                self.result.trips.push(Trip {
                     vehicle: id.clone(),
                     petrol: t.planned.powertrain == scenario::Powertrain::Petrol,
                     planned_depart_s: t.planned.depart_s(),
@@ -217,13 +320,13 @@ pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<Ru
             }
         }
         // Reports, through the wire format and the RSU's own decoder.
-        let mut by_number: HashMap<u32, (&str, f64)> = HashMap::new();
+        self.by_number.clear();
         let mut vehicle_steps = Vec::with_capacity(step.vehicles.len());
         let mut petrol_co2_mg = 0.0;
         let mut co2_mg = 0.0;
         let mut petrol_vehicles = 0;
         for (id, vars) in &step.vehicles {
-            let Some(t) = tracked.get_mut(id) else { continue };
+            let Some(t) = self.tracked.get_mut(id) else { continue };
             let speed = vars.speed.unwrap_or(0.0);
             let co2 = vars.co2.unwrap_or(0.0);
             let petrol = t.planned.powertrain == scenario::Powertrain::Petrol;
@@ -234,13 +337,13 @@ pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<Ru
                 petrol_vehicles += 1;
             }
             vehicle_steps.push(VehicleStep { speed_mps: speed, co2_mg_s: co2, petrol });
-            by_number.insert(t.numeric_id, (id.as_str(), speed));
+            self.by_number.insert(t.numeric_id, (id.clone(), speed));
             let (Some(lane), Some(lane_pos), Some((x, y)), Some(angle)) =
                 (&vars.lane_id, vars.lane_position, vars.position, vars.angle)
             else {
                 continue;
             };
-            let Some(position) = offsets.position(t.planned.path, lane, lane_pos) else { continue };
+            let Some(position) = self.prepared.offsets.position(t.planned.path, lane, lane_pos) else { continue };
             let report = VehicleReport {
                 vehicle_id: t.numeric_id,
                 timestamp_ms: now_ms,
@@ -253,44 +356,298 @@ pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<Ru
                 accel_mps2: vars.acceleration.unwrap_or(0.0) as f32,
                 powertrain: if petrol { Powertrain::Petrol } else { Powertrain::Electric },
             };
-            let encoded = encode_cobs_frame(&Message::Report(report), &mut frame).map_err(|e| format!("{e:?}"))?;
+            let encoded = encode_cobs_frame(&Message::Report(report), &mut self.frame).map_err(|e| format!("{e:?}"))?;
             let len = encoded.len();
-            rsu.accept(decode_cobs_frame(&mut frame[..len]), now_ms);
+            self.rsu.accept(decode_cobs_frame(&mut self.frame[..len]), now_ms);
         }
-        let mut advised = 0;
-        let decided = rsu.decide(now_ms, |advisory| {
-            let Some(&(id, speed)) = by_number.get(&advisory.vehicle_id) else { return Ok(()) };
-            match advisory.kind {
-                AdvisoryKind::Accelerate { accel_mps2, .. } => {
-                    advised += 1;
-                    let target = (speed + f64::from(accel_mps2) * DT_S).max(0.0);
-                    batch.set_speed_mode(id, SPEED_MODE_ALL_CHECKS_OFF).set_speed(id, target);
-                }
-                AdvisoryKind::UseLocalPlanning(_) => {
-                    batch.set_speed_mode(id, SPEED_MODE_DEFAULT).release_speed(id);
-                }
-            }
-            Ok::<(), String>(())
-        });
-        decided?;
         let collisions = step.collisions.len();
-        result.collisions += collisions;
-        let reward = Reward::of_step(&vehicle_steps, speed_limit, collisions > 0);
+        self.result.collisions += collisions;
+        let reward = Reward::of_step(&vehicle_steps, self.prepared.speed_limit, collisions > 0);
         let n = vehicle_steps.len();
-        result.step_records.push(StepRecord {
+        Ok(Advanced {
             time_s: step.time,
             vehicles: n,
-            advised,
             mean_speed_mps: if n > 0 { vehicle_steps.iter().map(|v| v.speed_mps).sum::<f64>() / n as f64 } else { 0.0 },
             petrol_co2_mg,
             petrol_vehicles,
             co2_mg,
             collisions,
+            arrivals,
             reward,
-            reward_omega: reward.scalarised(f64::from(config.omega)),
-        });
+        })
     }
-    result.wall_s = started.elapsed().as_secs_f64();
-    sumo.close().map_err(|e| format!("closing SUMO: {e}"))?;
-    Ok(result)
+
+    /// The RSU decides for the reports it holds; its advisories become the commands of the next SUMO step.
+    fn decide(&mut self) -> Result<Decided, String> {
+        let mut decided = Decided::default();
+        let (by_number, batch) = (&self.by_number, &mut self.batch);
+        self.rsu.decide(self.now_ms, |advisory| {
+            let Some((id, speed)) = by_number.get(&advisory.vehicle_id) else { return Ok(()) };
+            match advisory.kind {
+                AdvisoryKind::Accelerate { accel_mps2, .. } => {
+                    decided.advised += 1;
+                    let target = (speed + f64::from(accel_mps2) * DT_S).max(0.0);
+                    batch.set_speed_mode(id, SPEED_MODE_ALL_CHECKS_OFF).set_speed(id, target);
+                }
+                AdvisoryKind::UseLocalPlanning(_) => {
+                    decided.local_planning += 1;
+                    batch.set_speed_mode(id, SPEED_MODE_DEFAULT).release_speed(id);
+                }
+            }
+            Ok::<(), String>(())
+        })?;
+        Ok(decided)
+    }
+
+    fn record(&self, step: &Advanced, decided: &Decided) -> StepRecord {
+        StepRecord {
+            time_s: step.time_s,
+            vehicles: step.vehicles,
+            advised: decided.advised,
+            mean_speed_mps: step.mean_speed_mps,
+            petrol_co2_mg: step.petrol_co2_mg,
+            petrol_vehicles: step.petrol_vehicles,
+            co2_mg: step.co2_mg,
+            collisions: step.collisions,
+            reward: step.reward,
+            reward_omega: step.reward.scalarised(f64::from(self.omega)),
+        }
+    }
+
+    /// Closes SUMO (if still running) and hands back what the run measured.
+    fn finish(mut self) -> Result<RunResult, String> {
+        self.result.wall_s = self.started.elapsed().as_secs_f64();
+        if let Some(sumo) = self.sumo.take() {
+            sumo.close().map_err(|e| format!("closing SUMO: {e}"))?;
+        }
+        Ok(self.result)
+    }
+}
+
+/// Runs one closed-loop simulation with `policy`.
+pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<RunResult, String> {
+    let prepared = Prepared::new(config)?;
+    let mut state = Loop::start(&prepared, config, policy)?;
+    for _ in 0..prepared.steps() {
+        let step = state.advance()?;
+        let decided = state.decide()?;
+        let record = state.record(&step, &decided);
+        state.result.step_records.push(record);
+    }
+    state.finish()
+}
+
+/// A policy whose accelerations come from outside (a learner): each node slot gets the acceleration set for
+/// its vehicle, NaN (so local planning) when none was. The shield, or clamping with the shield off, then
+/// applies exactly as at deployment.
+#[derive(Clone, Debug)]
+pub struct ExternalActions {
+    actions: Rc<RefCell<HashMap<u32, f32>>>,
+    bounds: (f32, f32),
+}
+
+impl ExternalActions {
+    /// Actions clamped by the shield into `[a_min, a_max]`, m/s².
+    pub fn new(a_min: f32, a_max: f32) -> Self {
+        Self { actions: Rc::default(), bounds: (a_min, a_max) }
+    }
+
+    /// Sets the accelerations (RSU vehicle number, m/s²) of the next decision; a repeated vehicle's last wins.
+    pub fn set(&self, actions: &[(u32, f32)]) {
+        let mut map = self.actions.borrow_mut();
+        map.clear();
+        map.extend(actions.iter().copied());
+    }
+
+    /// Forgets the accelerations set.
+    pub fn clear(&self) {
+        self.actions.borrow_mut().clear();
+    }
+}
+
+impl<const N: usize, const E: usize> Policy<N, E> for ExternalActions {
+    type Error = core::convert::Infallible;
+
+    fn infer(&mut self, graph: &Graph<N, E>, out: &mut [f32; N]) -> Result<(), Self::Error> {
+        *out = [0.0; N];
+        let actions = self.actions.borrow();
+        for (slot, node) in out.iter_mut().zip(graph.nodes()) {
+            *slot = actions.get(&node.vehicle.id).copied().unwrap_or(f32::NAN);
+        }
+        Ok(())
+    }
+
+    fn bounds(&self) -> (f32, f32) {
+        self.bounds
+    }
+}
+
+/// One edge of an observation: `(source slot, target slot, relation, [1/d, χ/π])` (`onnx/README.md`).
+pub type ObservedEdge = (u8, u8, u8, [f32; 2]);
+
+/// The graph the RSU built from the reports of a step, in its slot order: what a learner observes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// Simulation time, s.
+    pub time_s: f64,
+    /// RSU vehicle number of each node slot.
+    pub vehicles: Vec<u32>,
+    /// `[s, v, ã, k]` of each node slot.
+    pub node_features: Vec<[f32; 4]>,
+    /// Edges, sorted by (target, relation, source).
+    pub edges: Vec<ObservedEdge>,
+    /// ω in the graph.
+    pub omega: f32,
+}
+
+impl Observation {
+    fn of_graph(time_s: f64, graph: &Graph<N_MAX, E_MAX>) -> Self {
+        Self {
+            time_s,
+            vehicles: graph.nodes().iter().map(|n| n.vehicle.id).collect(),
+            node_features: graph.nodes().iter().map(|n| n.features).collect(),
+            edges: graph.edges().iter().map(|e| (e.source, e.target, e.relation.0, e.features)).collect(),
+            omega: graph.omega(),
+        }
+    }
+}
+
+/// Counters of one step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StepInfo {
+    /// Collisions that started in the step.
+    pub collisions: u32,
+    /// Trips completed in the step (collided vehicles excluded).
+    pub arrivals: u32,
+    /// Vehicles advised an acceleration by the decision applied in the step.
+    pub advised: u32,
+    /// Vehicles told to plan locally by that decision.
+    pub local_planning: u32,
+}
+
+/// What one [`Env::step`] led to.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Transition {
+    /// The graph after the step (the next decision's input).
+    pub observation: Observation,
+    /// `[R_eff, R_env, R_saf]` of the step.
+    pub reward: [f64; 3],
+    /// Every planned vehicle has departed and left the network.
+    pub terminated: bool,
+    /// The scenario's duration is over.
+    pub truncated: bool,
+    /// Counters.
+    pub info: StepInfo,
+}
+
+/// The closed loop as a learner's environment: the learner's accelerations replace the policy.
+///
+/// [`Env::reset`] starts SUMO, runs its first step and observes the RSU's graph; [`Env::step`] applies
+/// accelerations to that very graph (through the shield), steps SUMO and returns the step's reward and the
+/// next graph. Once the episode is over (truncated or terminated) SUMO is closed and `step` fails.
+pub struct Env<'s> {
+    state: Loop<'s, ExternalActions>,
+    actions: ExternalActions,
+    /// Vehicle numbers of the slots of the last observation.
+    observed: Vec<u32>,
+    done: bool,
+}
+
+impl<'s> Env<'s> {
+    /// Starts an episode of `prepared` (made from `config`) with accelerations bounded by `a_min`, `a_max`.
+    pub fn reset(
+        prepared: &'s Prepared,
+        config: &LoopConfig,
+        a_min: f32,
+        a_max: f32,
+    ) -> Result<(Self, Observation), String> {
+        if prepared.steps() < 2 {
+            return Err(format!("an episode needs at least 2 steps, the scenario has {}", prepared.steps()));
+        }
+        let actions = ExternalActions::new(a_min, a_max);
+        let state = Loop::start(prepared, config, actions.clone())?;
+        let mut env = Self { state, actions, observed: Vec::new(), done: false };
+        if let Err(e) = env.state.advance() {
+            env.done = true;
+            return Err(e);
+        }
+        let observation = env.observe();
+        Ok((env, observation))
+    }
+
+    /// Whether the episode is over.
+    pub fn done(&self) -> bool {
+        self.done
+    }
+
+    /// Steps taken by SUMO so far.
+    pub fn steps(&self) -> usize {
+        self.state.result.steps
+    }
+
+    /// Builds the RSU's graph of the current reports without applying anything (a decision whose advisories
+    /// are dropped; the real one rebuilds the same graph from the same table at the same time).
+    fn observe(&mut self) -> Observation {
+        self.actions.clear();
+        let _ = self.state.rsu.decide(self.state.now_ms, |_| Ok::<(), core::convert::Infallible>(()));
+        let observation = Observation::of_graph(self.state.time_s, self.state.rsu.graph());
+        self.observed.clone_from(&observation.vehicles);
+        observation
+    }
+
+    fn end(&mut self) {
+        self.done = true;
+        if let Some(sumo) = self.state.sumo.take() {
+            let _ = sumo.close();
+        }
+    }
+
+    /// Applies `actions` (RSU vehicle number, m/s²) to the last observation's vehicles; vehicles without an
+    /// action plan locally. Returns the reward of the SUMO step that follows and the next observation.
+    pub fn step(&mut self, actions: &[(u32, f32)]) -> Result<Transition, String> {
+        if self.done {
+            return Err("the episode is over: send Reset".into());
+        }
+        self.actions.set(actions);
+        let decided = self.state.decide();
+        self.actions.clear();
+        let decided = match decided {
+            Ok(d) => d,
+            Err(e) => {
+                self.end();
+                return Err(e);
+            }
+        };
+        let nodes = self.state.rsu.graph().nodes();
+        if !nodes.iter().map(|n| n.vehicle.id).eq(self.observed.iter().copied()) {
+            self.end();
+            return Err("internal error: the RSU decided on another graph than the one observed".into());
+        }
+        let step = match self.state.advance() {
+            Ok(step) => step,
+            Err(e) => {
+                self.end();
+                return Err(e);
+            }
+        };
+        let observation = self.observe();
+        let truncated = self.state.result.steps >= self.state.prepared.steps();
+        let terminated = step.vehicles == 0 && self.state.departed == self.state.prepared.plan.len();
+        if truncated || terminated {
+            self.end();
+        }
+        let r = step.reward;
+        Ok(Transition {
+            observation,
+            reward: [r.efficiency, r.environment, r.safety],
+            terminated,
+            truncated,
+            info: StepInfo {
+                collisions: step.collisions as u32,
+                arrivals: step.arrivals as u32,
+                advised: decided.advised as u32,
+                local_planning: decided.local_planning as u32,
+            },
+        })
+    }
 }

@@ -2,6 +2,7 @@
 #![deny(missing_docs)]
 
 pub mod baselines;
+pub mod check;
 pub mod closed_loop;
 pub mod eval;
 pub mod metrics;
@@ -9,5 +10,6 @@ pub mod pareto;
 pub mod plots;
 pub mod scenario;
 pub mod scenes;
+pub mod serve;
 pub mod sumo_map;
 pub mod traci;

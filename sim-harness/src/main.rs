@@ -5,7 +5,8 @@
 //! - `infer`: run a policy on one recorded scene and print its actions as JSON;
 //! - `map`: build a scenario's SUMO network with netconvert and write its intersection map (postcard);
 //! - `eval`: evaluate a policy over an ω sweep in real SUMO (Pareto fronts, hypervolumes, clusters, Δ_F trend);
-//! - `select`: pick the fairest Pareto policy of an evaluation report within CO₂ and speed limits.
+//! - `select`: pick the fairest Pareto policy of an evaluation report within CO₂ and speed limits;
+//! - `serve --stdio`: the closed loop as a learner's environment over the protocol of `PROTOCOL.md`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -191,6 +192,16 @@ enum Command {
     },
     /// Pick the fairest (smallest |Δ_F|) Pareto policy (paper definition) of an evaluation report whose mean
     /// petrol CO₂ and mean speed meet the limits; exits 2 when none does.
+    /// Compare an eval report with the paper's claims, the reference's numbers and `onnx/metrics.json`;
+    /// exits 1 on a regression against `metrics.json`.
+    Check {
+        /// `report.json` written by `eval`.
+        #[arg(long)]
+        report: PathBuf,
+        /// Committed expectations (skipped when the file does not exist).
+        #[arg(long, default_value = "onnx/metrics.json")]
+        metrics: PathBuf,
+    },
     Select {
         /// `report.json` written by `eval`.
         #[arg(long)]
@@ -220,6 +231,23 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "results/baselines")]
         out: PathBuf,
+    },
+    /// Serve the closed loop to a learner over the binary protocol of sim-harness/PROTOCOL.md (length-prefixed
+    /// postcard frames on stdin/stdout; logs on stderr).
+    Serve {
+        /// Speak the protocol on stdin/stdout (the only transport).
+        #[arg(long)]
+        stdio: bool,
+        /// Folder for the episodes' scenario files and SUMO output [default: a fresh temporary folder,
+        /// removed at exit].
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+        /// Smallest acceleration an action may advise, m/s² (the exported actor's `rsu.a_min`).
+        #[arg(long, default_value_t = -5.0, allow_negative_numbers = true)]
+        a_min: f32,
+        /// Largest acceleration an action may advise, m/s² (the exported actor's `rsu.a_max`).
+        #[arg(long, default_value_t = 5.0, allow_negative_numbers = true)]
+        a_max: f32,
     },
 }
 
@@ -399,6 +427,21 @@ fn run(cli: Cli) -> Result<(), String> {
             }
             print_eval_summary(&report, &out);
         }
+        Command::Check { report, metrics } => {
+            let (report_value, metrics_value) = sim_harness::check::load(&report, &metrics)?;
+            if metrics_value.is_none() {
+                println!("(no {}: only claims and reference numbers are checked)", metrics.display());
+            }
+            let claims = sim_harness::check::check(&report_value, metrics_value.as_ref());
+            for c in &claims {
+                let guard = if c.regression_guard { " [regression guard]" } else { "" };
+                println!("{:<6} {}: {}{guard}", if c.holds { "holds" } else { "FAILS" }, c.claim, c.figure);
+            }
+            let regressions = claims.iter().filter(|c| c.regression_guard && !c.holds).count();
+            if regressions > 0 {
+                return Err(format!("{regressions} regression(s) against {}", metrics.display()));
+            }
+        }
         Command::Select { report, max_co2, min_speed } => {
             let pareto = eval::read_pareto_records(&report)?;
             match eval::select(&pareto, max_co2, min_speed) {
@@ -458,6 +501,25 @@ fn run(cli: Cli) -> Result<(), String> {
         }
         Command::Baselines { scenario, duration, seed, fcfs_no_shield, out } => {
             run_baselines(scenario, duration, seed, fcfs_no_shield, &out)?;
+        }
+        Command::Serve { stdio, work_dir, a_min, a_max } => {
+            if !stdio {
+                return Err("serve: only --stdio is supported".into());
+            }
+            if !(a_min.is_finite() && a_max.is_finite() && a_min < 0.0 && a_max > 0.0) {
+                return Err(format!("serve: bounds [{a_min}, {a_max}] must be finite with a_min < 0 < a_max"));
+            }
+            let temporary = work_dir.is_none();
+            let work_dir = work_dir
+                .unwrap_or_else(|| std::env::temp_dir().join(format!("sim-harness-serve-{}", std::process::id())));
+            let options = sim_harness::serve::ServeOptions { work_dir: work_dir.clone(), a_min, a_max };
+            let mut input = std::io::stdin().lock();
+            let mut output = std::io::BufWriter::new(std::io::stdout().lock());
+            let served = sim_harness::serve::serve(&mut input, &mut output, &options);
+            if temporary {
+                let _ = std::fs::remove_dir_all(&work_dir);
+            }
+            served?;
         }
     }
     Ok(())
