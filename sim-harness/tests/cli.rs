@@ -1,0 +1,66 @@
+//! The command line: bad arguments and bad model files give a clear error and a non-zero exit, never a
+//! panic or a hang.
+
+use std::process::Command;
+
+fn harness(args: &[&str]) -> (i32, String) {
+    // From the repository root, as the README runs it (default paths are relative to it).
+    let output = Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+        .args(args)
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+        .output()
+        .expect("binary runs");
+    let text = String::from_utf8_lossy(&output.stderr).into_owned() + &String::from_utf8_lossy(&output.stdout);
+    (output.status.code().unwrap_or(-1), text)
+}
+
+fn temp(name: &str, bytes: &[u8]) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("rsu-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, bytes).unwrap();
+    path
+}
+
+#[test]
+fn missing_and_corrupt_models_are_named() {
+    let scene = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/two_vehicle_crossing.json");
+    let (code, text) = harness(&["infer", "--model", "/nonexistent/model.onnx", "--scene", scene]);
+    assert_eq!(code, 1);
+    assert!(text.contains("/nonexistent/model.onnx") && !text.contains("panicked"), "{text}");
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../onnx/pareto.onnx");
+    let bytes = std::fs::read(model).unwrap();
+    let corrupt = temp("corrupt.onnx", &bytes[..bytes.len() / 2]);
+    for backend in ["native", "tract"] {
+        let (code, text) =
+            harness(&["infer", "--model", corrupt.to_str().unwrap(), "--scene", scene, "--backend", backend]);
+        assert_eq!(code, 1, "{backend}: {text}");
+        assert!(text.contains("corrupt.onnx") && !text.contains("panicked"), "{backend}: {text}");
+    }
+    let (code, text) = harness(&["run", "--model", corrupt.to_str().unwrap(), "--duration", "5"]);
+    assert_eq!(code, 1);
+    assert!(text.contains("corrupt.onnx"), "{text}");
+}
+
+#[test]
+fn out_of_range_arguments_are_refused() {
+    for (args, needle) in [
+        (vec!["run", "--omega", "1.5"], "--omega"),
+        (vec!["run", "--duration=-3"], "--duration must be"),
+        (vec!["run", "--backend", "gpu"], "gpu"),
+        (vec!["eval", "--omegas", "0"], "at least one ω"),
+        (vec!["nonsense"], "nonsense"),
+    ] {
+        let (code, text) = harness(&args);
+        assert_ne!(code, 0, "{args:?} succeeded: {text}");
+        assert!(text.contains(needle) && !text.contains("panicked"), "{args:?}: {text}");
+    }
+}
+
+#[test]
+fn scene_files_are_validated() {
+    let bad = temp("bad-scene.json", br#"{"omega": 0.5, "reports": [{"vehicle_id": 1}]}"#);
+    let (code, text) = harness(&["infer", "--scene", bad.to_str().unwrap()]);
+    assert_eq!(code, 1);
+    assert!(text.contains("not a scene"), "{text}");
+}
