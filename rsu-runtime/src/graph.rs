@@ -205,10 +205,15 @@ impl<const N: usize, const E: usize> Graph<N, E> {
         self.omega
     }
 
-    /// Rebuilds the graph from `vehicles` (at most `N`, any order).
-    pub fn build(&mut self, map: &IntersectionMap, vehicles: &[Vehicle], omega: f32) -> Result<(), GraphError> {
+    /// Removes every node and edge.
+    pub fn clear(&mut self) {
         self.nodes.clear();
         self.edges.clear();
+    }
+
+    /// Rebuilds the graph from `vehicles` (at most `N`, any order); on an error the graph is left empty.
+    pub fn build(&mut self, map: &IntersectionMap, vehicles: &[Vehicle], omega: f32) -> Result<(), GraphError> {
+        self.clear();
         if !(0.0..=1.0).contains(&omega) {
             return Err(GraphError::Omega);
         }
@@ -218,7 +223,10 @@ impl<const N: usize, const E: usize> Graph<N, E> {
         }
         let speed_scale = map.speed_limit_mps();
         for v in vehicles {
-            let path = map.path(v.path).ok_or(GraphError::UnknownPath { vehicle_id: v.id })?;
+            let Some(path) = map.path(v.path) else {
+                self.clear();
+                return Err(GraphError::UnknownPath { vehicle_id: v.id });
+            };
             let features = [
                 (v.s_m - path.entry_m) / POSITION_SCALE_M,
                 v.speed_mps / speed_scale,
@@ -482,7 +490,9 @@ mod tests {
         let a = vehicle(1, 1, 90.0, [1.6, -17.2], FRAC_PI_2, Powertrain::Petrol);
         let mut g = G::new();
         assert_eq!(g.build(&map, &[a, a], 0.5), Err(GraphError::DuplicateVehicle { vehicle_id: 1 }));
-        assert_eq!(g.build(&map, &[Vehicle { path: 12, ..a }], 0.5), Err(GraphError::UnknownPath { vehicle_id: 1 }));
+        let b = Vehicle { id: 2, ..a };
+        assert_eq!(g.build(&map, &[a, Vehicle { path: 12, ..b }], 0.5), Err(GraphError::UnknownPath { vehicle_id: 2 }));
+        assert!(g.nodes().is_empty() && g.edges().is_empty(), "a failed build leaves the graph empty");
         assert_eq!(g.build(&map, &[a], f32::NAN), Err(GraphError::Omega));
         let many = [a; 9];
         assert_eq!(g.build(&map, &many, 0.5), Err(GraphError::TooManyVehicles));

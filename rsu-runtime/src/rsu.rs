@@ -223,8 +223,26 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
         })
     }
 
-    /// Decides for the tracked vehicles and hands each advisory to `emit`.
+    /// Decides for the tracked vehicles and hands each advisory to `emit`: [`Rsu::observe`], then
+    /// [`Rsu::act`].
     pub fn decide<X>(
+        &mut self,
+        now_ms: u64,
+        mut emit: impl FnMut(&Advisory) -> Result<(), X>,
+    ) -> Result<TickSummary, X> {
+        let observed = self.observe(now_ms, &mut emit)?;
+        let acted = self.act(now_ms, &mut emit)?;
+        Ok(TickSummary {
+            controlled: acted.controlled,
+            advised: observed.advised + acted.advised,
+            local_planning: observed.local_planning + acted.local_planning,
+        })
+    }
+
+    /// First half of a decision: drops silent vehicles, keeps the `N` nearest the junction and builds the
+    /// graph of them ([`Rsu::graph`]); vehicles beyond capacity (or all, if the graph cannot be built) are
+    /// told to plan locally through `emit`. A learner observes the graph between this and [`Rsu::act`].
+    pub fn observe<X>(
         &mut self,
         now_ms: u64,
         mut emit: impl FnMut(&Advisory) -> Result<(), X>,
@@ -242,36 +260,28 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
         let mut dropped: Vec<u32, T> = Vec::new();
         select_nearest(self.map, &all, &mut kept, &mut dropped);
         let mut summary = TickSummary::default();
-        let mut send = |vehicle_id: u32, kind: AdvisoryKind, summary: &mut TickSummary, stats: &mut RsuStats| {
-            match kind {
-                AdvisoryKind::Accelerate { .. } => {
-                    summary.advised += 1;
-                    stats.advised += 1;
-                }
-                AdvisoryKind::UseLocalPlanning(_) => {
-                    summary.local_planning += 1;
-                    stats.local_planning += 1;
-                }
-            }
-            emit(&Advisory { vehicle_id, timestamp_ms: now_ms, kind })
-        };
         for &id in &dropped {
             let kind = AdvisoryKind::UseLocalPlanning(LocalPlanningReason::OverCapacity);
-            send(id, kind, &mut summary, &mut self.stats)?;
+            self.send(now_ms, id, kind, &mut summary, &mut emit)?;
         }
-        match self.graph.build(self.map, &kept, self.omega) {
-            Ok(()) => {}
-            // Duplicates cannot occur (the table is keyed by id) and ω is validated; refuse rather than guess.
-            Err(GraphError::TooManyVehicles | GraphError::DuplicateVehicle { .. } | GraphError::Omega)
-            | Err(GraphError::UnknownPath { .. }) => {
-                for v in &kept {
-                    let kind = AdvisoryKind::UseLocalPlanning(LocalPlanningReason::InvalidReport);
-                    send(v.id, kind, &mut summary, &mut self.stats)?;
-                }
-                return Ok(summary);
+        // Duplicates cannot occur (the table is keyed by id), paths are checked on arrival and ω is
+        // validated; should the build still fail, refuse every vehicle rather than guess.
+        if let Err(GraphError::TooManyVehicles | GraphError::DuplicateVehicle { .. } | GraphError::Omega)
+        | Err(GraphError::UnknownPath { .. }) = self.graph.build(self.map, &kept, self.omega)
+        {
+            for v in &kept {
+                let kind = AdvisoryKind::UseLocalPlanning(LocalPlanningReason::InvalidReport);
+                self.send(now_ms, v.id, kind, &mut summary, &mut emit)?;
             }
         }
         summary.controlled = self.graph.nodes().len();
+        Ok(summary)
+    }
+
+    /// Second half of a decision: infers on the graph [`Rsu::observe`] built, shields, and hands one
+    /// advisory per graph vehicle to `emit`.
+    pub fn act<X>(&mut self, now_ms: u64, mut emit: impl FnMut(&Advisory) -> Result<(), X>) -> Result<TickSummary, X> {
+        let mut summary = TickSummary { controlled: self.graph.nodes().len(), ..TickSummary::default() };
         let mut proposed = [f32::NAN; N];
         if self.policy.infer(&self.graph, &mut proposed).is_err() {
             proposed = [f32::NAN; N];
@@ -283,14 +293,37 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
             self.shield.clamp_only(&self.graph, &proposed, &mut verdicts);
         }
         let valid_for_ms = self.config.advisory_valid_ms;
-        for (node, verdict) in self.graph.nodes().iter().zip(verdicts.iter()) {
+        for (slot, verdict) in verdicts.iter().enumerate().take(self.graph.nodes().len()) {
             let kind = match *verdict {
                 Verdict::Advise(accel_mps2) => AdvisoryKind::Accelerate { accel_mps2, valid_for_ms },
                 Verdict::LocalPlanning(reason) => AdvisoryKind::UseLocalPlanning(reason),
             };
-            send(node.vehicle.id, kind, &mut summary, &mut self.stats)?;
+            // `send` needs `&mut self`, so the id is read out of the graph first.
+            let id = self.graph.nodes()[slot].vehicle.id;
+            self.send(now_ms, id, kind, &mut summary, &mut emit)?;
         }
         Ok(summary)
+    }
+
+    fn send<X>(
+        &mut self,
+        now_ms: u64,
+        vehicle_id: u32,
+        kind: AdvisoryKind,
+        summary: &mut TickSummary,
+        emit: &mut impl FnMut(&Advisory) -> Result<(), X>,
+    ) -> Result<(), X> {
+        match kind {
+            AdvisoryKind::Accelerate { .. } => {
+                summary.advised += 1;
+                self.stats.advised += 1;
+            }
+            AdvisoryKind::UseLocalPlanning(_) => {
+                summary.local_planning += 1;
+                self.stats.local_planning += 1;
+            }
+        }
+        emit(&Advisory { vehicle_id, timestamp_ms: now_ms, kind })
     }
 
     /// Runs `ticks` ticks (forever with `None`), one per period.

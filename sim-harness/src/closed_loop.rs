@@ -379,9 +379,28 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
 
     /// The RSU decides for the reports it holds; its advisories become the commands of the next SUMO step.
     fn decide(&mut self) -> Result<Decided, String> {
+        let observed = self.observe()?;
+        let acted = self.act()?;
+        Ok(Decided {
+            advised: observed.advised + acted.advised,
+            local_planning: observed.local_planning + acted.local_planning,
+        })
+    }
+
+    /// The RSU builds its graph ([`Rsu::observe`]); vehicles it cannot control get their commands now.
+    fn observe(&mut self) -> Result<Decided, String> {
+        self.apply(Phase::Observe)
+    }
+
+    /// The RSU infers and shields on that graph ([`Rsu::act`]).
+    fn act(&mut self) -> Result<Decided, String> {
+        self.apply(Phase::Act)
+    }
+
+    fn apply(&mut self, phase: Phase) -> Result<Decided, String> {
         let mut decided = Decided::default();
         let (by_number, batch) = (&self.by_number, &mut self.batch);
-        self.rsu.decide(self.now_ms, |advisory| {
+        let to_commands = |advisory: &rsu_runtime::message::Advisory| {
             let Some((id, speed)) = by_number.get(&advisory.vehicle_id) else { return Ok(()) };
             match advisory.kind {
                 AdvisoryKind::Accelerate { accel_mps2, .. } => {
@@ -395,7 +414,11 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 }
             }
             Ok::<(), String>(())
-        })?;
+        };
+        match phase {
+            Phase::Observe => self.rsu.observe(self.now_ms, to_commands)?,
+            Phase::Act => self.rsu.act(self.now_ms, to_commands)?,
+        };
         Ok(decided)
     }
 
@@ -422,6 +445,13 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         }
         Ok(self.result)
     }
+}
+
+/// The two halves of an RSU decision.
+#[derive(Clone, Copy)]
+enum Phase {
+    Observe,
+    Act,
 }
 
 /// Runs one closed-loop simulation with `policy`.
@@ -548,8 +578,8 @@ pub struct Transition {
 pub struct Env<'s> {
     state: Loop<'s, ExternalActions>,
     actions: ExternalActions,
-    /// Vehicle numbers of the slots of the last observation.
-    observed: Vec<u32>,
+    /// What the observation half of the current decision advised (vehicles beyond capacity).
+    pending: Decided,
     done: bool,
 }
 
@@ -566,12 +596,12 @@ impl<'s> Env<'s> {
         }
         let actions = ExternalActions::new(a_min, a_max);
         let state = Loop::start(prepared, config, actions.clone())?;
-        let mut env = Self { state, actions, observed: Vec::new(), done: false };
+        let mut env = Self { state, actions, pending: Decided::default(), done: false };
         if let Err(e) = env.state.advance() {
             env.done = true;
             return Err(e);
         }
-        let observation = env.observe();
+        let observation = env.observe().inspect_err(|_| env.done = true)?;
         Ok((env, observation))
     }
 
@@ -585,14 +615,11 @@ impl<'s> Env<'s> {
         self.state.result.steps
     }
 
-    /// Builds the RSU's graph of the current reports without applying anything (a decision whose advisories
-    /// are dropped; the real one rebuilds the same graph from the same table at the same time).
-    fn observe(&mut self) -> Observation {
-        self.actions.clear();
-        let _ = self.state.rsu.decide(self.state.now_ms, |_| Ok::<(), core::convert::Infallible>(()));
-        let observation = Observation::of_graph(self.state.time_s, self.state.rsu.graph());
-        self.observed.clone_from(&observation.vehicles);
-        observation
+    /// The first half of the RSU's decision: it builds the graph of the current reports (vehicles beyond its
+    /// capacity get their local-planning commands now); the learner acts on exactly this graph.
+    fn observe(&mut self) -> Result<Observation, String> {
+        self.pending = self.state.observe()?;
+        Ok(Observation::of_graph(self.state.time_s, self.state.rsu.graph()))
     }
 
     fn end(&mut self) {
@@ -609,20 +636,18 @@ impl<'s> Env<'s> {
             return Err("the episode is over: send Reset".into());
         }
         self.actions.set(actions);
-        let decided = self.state.decide();
+        let acted = self.state.act();
         self.actions.clear();
-        let decided = match decided {
-            Ok(d) => d,
+        let decided = match acted {
+            Ok(acted) => Decided {
+                advised: self.pending.advised + acted.advised,
+                local_planning: self.pending.local_planning + acted.local_planning,
+            },
             Err(e) => {
                 self.end();
                 return Err(e);
             }
         };
-        let nodes = self.state.rsu.graph().nodes();
-        if !nodes.iter().map(|n| n.vehicle.id).eq(self.observed.iter().copied()) {
-            self.end();
-            return Err("internal error: the RSU decided on another graph than the one observed".into());
-        }
         let step = match self.state.advance() {
             Ok(step) => step,
             Err(e) => {
@@ -630,7 +655,13 @@ impl<'s> Env<'s> {
                 return Err(e);
             }
         };
-        let observation = self.observe();
+        let observation = match self.observe() {
+            Ok(observation) => observation,
+            Err(e) => {
+                self.end();
+                return Err(e);
+            }
+        };
         let truncated = self.state.result.steps >= self.state.prepared.steps();
         let terminated = step.vehicles == 0 && self.state.departed == self.state.prepared.plan.len();
         if truncated || terminated {
