@@ -13,3 +13,4 @@ pub mod scenes;
 pub mod serve;
 pub mod sumo_map;
 pub mod traci;
+pub mod xml;

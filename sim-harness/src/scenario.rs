@@ -33,6 +33,7 @@ use chacha20::ChaCha8Rng;
 use chacha20::rand_core::{Rng, SeedableRng};
 
 use crate::sumo_map::{self, ARMS, CENTRE, Scenario};
+use crate::xml::escape;
 
 /// Simulation step, s.
 pub const STEP_LENGTH_S: f64 = 0.1;
@@ -711,21 +712,6 @@ fn num(x: f64) -> String {
 /// A step count as seconds with one decimal, by integer arithmetic.
 fn step_time(steps: u32) -> String {
     format!("{}.{}", steps / STEPS_PER_SECOND, steps % STEPS_PER_SECOND)
-}
-
-fn escape(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    for c in text.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\'' => out.push_str("&apos;"),
-            c => out.push(c),
-        }
-    }
-    out
 }
 
 /// One line describing what generated the files; `--` cannot appear in an XML comment.
