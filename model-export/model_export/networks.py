@@ -1,4 +1,4 @@
-"""The actor network of Fig. 2 (node/edge/ω encoders, RGCN⁺, RGCN, FF head, tanh decoder).
+"""The actor and twin critic of Fig. 2 (node/edge/ω encoders, RGCN⁺, RGCN, FF head, decoder).
 
 The attribute names are the ONNX initializer names of the tensor contract (onnx/README.md): the TorchScript
 exporter names each initializer after its `state_dict` key, and the Rust runtimes look parameters up by those
@@ -12,6 +12,9 @@ the parameters and the arithmetic unchanged:
    with a scatter-add over an edge list.
 2. *combination*: `RelationalConv.combine` applies the self/root weight and the per-relation weights to those
    means. The linear map commutes with the mean, which is why mean (not max) aggregation was chosen.
+
+The packed pass (`GraphTrunk.packed_output`, training) works on a `PackedBatch`: the means exist only for the
+non-empty (target, relation) pairs, so its cost follows the real edges, never V·R or N_MAX².
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model_export import contract
+from model_export.graphs import PackedBatch
 
 
 def _uniform_(tensor: torch.Tensor, fan_in: int, gain: float) -> None:
@@ -123,34 +127,79 @@ class RelationalConv(nn.Module):
         per_relation = torch.matmul(relation_means, self.relation_weight.transpose(-1, -2))  # [..., R, V, out]
         return F.relu(F.linear(x, self.self_weight_param) + per_relation.sum(dim=-3) + self.bias)
 
+    def combine_packed(self, x: torch.Tensor, pair_means: torch.Tensor, batch: PackedBatch) -> torch.Tensor:
+        """`combine` on a packed batch: x [V, in], pair_means [P, message] (the non-empty means only) -> [V, out].
 
-class Actor(nn.Module):
-    """The deterministic actor: per-vehicle acceleration in [a_min, a_max], 0 for padding slots."""
+        Pairs are grouped by relation, so W_r is one matrix product over a contiguous block of rows; summing the
+        products onto their targets gives Σ_r W_r mean_r, where an absent pair is the dense pass's zero mean.
+        """
+        offsets = batch.relation_offsets
+        sizes = [offsets[r + 1] - offsets[r] for r in range(self.relations)]
+        # split/unbind rather than slicing/indexing: their backward is one cat/stack, where each slice's or
+        # index's backward would allocate and fill a zero tensor of the full size (R of them per layer).
+        blocks = [block.matmul(weight.transpose(0, 1))
+                  for block, weight, size in zip(pair_means.split(sizes), self.relation_weight.unbind(0), sizes)
+                  if size > 0]
+        per_pair = torch.cat(blocks) if blocks else x.new_zeros(0, self.out_features)  # [P, out]
+        return F.relu(F.linear(x, self.self_weight_param) + batch.pair_to_target.apply(per_pair) + self.bias)
 
-    def __init__(self, a_min: float = contract.A_MIN, a_max: float = contract.A_MAX,
-                 hidden: int = contract.HIDDEN, edge_hidden: int = contract.EDGE_HIDDEN,
-                 relations: int = contract.RELATIONS) -> None:
+
+class GraphTrunk(nn.Module):
+    """Encoders, RGCN⁺, RGCN, FF head on [h2 ‖ o] and a linear decoder to one scalar per node.
+
+    The actor is one trunk (on x_i) and each critic head another (on [x_i ‖ a_i]); the attribute names are the
+    contract's parameter names, and they are created in this order so that a seed gives the same actor
+    parameters as before the trunk was factored out (the export's reproducibility depends on it).
+    """
+
+    def __init__(self, node_features: int, hidden: int, edge_hidden: int, relations: int,
+                 decoder_gain: float) -> None:
         super().__init__()
-        if not a_min < a_max:
-            raise ValueError(f"need a_min < a_max, got a_min={a_min}, a_max={a_max}")
-        # Plain floats, not buffers: buffers would become extra ONNX initializers outside the contract;
-        # the bounds travel in the ONNX metadata instead.
-        self.a_min = float(a_min)
-        self.a_max = float(a_max)
         self.hidden = hidden
         self.edge_hidden = edge_hidden
         self.relations = relations
-
-        self.node_encoder = _init_linear(nn.Linear(contract.NODE_FEATURES, hidden), _RELU_GAIN)
+        self.node_encoder = _init_linear(nn.Linear(node_features, hidden), _RELU_GAIN)
         self.edge_encoder = _init_linear(nn.Linear(contract.EDGE_FEATURES, edge_hidden), _RELU_GAIN)
         self.omega_encoder = _init_linear(nn.Linear(2, hidden), _RELU_GAIN)
         self.conv1 = RelationalConv(hidden, hidden + edge_hidden, hidden, relations, "self_weight")
         self.conv2 = RelationalConv(hidden, hidden, hidden, relations, "root_weight")
         self.head = _init_linear(nn.Linear(2 * hidden, hidden), _RELU_GAIN)
+        self.decoder = _init_linear(nn.Linear(hidden, 1), decoder_gain)
+
+    def packed_output(self, batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
+        """The decoder's output per node on a packed batch: node_input [V, in] -> [V] (before any squashing).
+
+        The same arithmetic as the dense pass, with the adjacency matmuls replaced by the batch's sparse maps.
+        """
+        nodes = F.relu(self.node_encoder(node_input))  # [V, H]
+        edges = F.relu(self.edge_encoder(batch.edge_feat))  # [E, Eh]
+        omega_code = F.relu(self.omega_encoder(torch.cat([batch.omega, 1.0 - batch.omega], dim=-1)))  # [G, H]
+        messages1 = torch.cat([batch.source_mean.apply(nodes), batch.edge_mean.apply(edges)], dim=-1)  # [P, H+Eh]
+        h1 = self.conv1.combine_packed(nodes, messages1, batch)
+        h2 = self.conv2.combine_packed(h1, batch.source_mean.apply(h1), batch)
+        # The ω half of the FF layer once per graph, then broadcast to its nodes (as head_on_vehicles does).
+        weight = self.head.weight
+        omega_part = F.linear(omega_code, weight[:, self.hidden:], self.head.bias)  # [G, H]
+        z = F.relu(F.linear(h2, weight[:, :self.hidden]) + batch.graph_broadcast.apply(omega_part))
+        return self.decoder(z).squeeze(-1)
+
+
+class Actor(GraphTrunk):
+    """The deterministic actor: per-vehicle acceleration in [a_min, a_max], 0 for padding slots."""
+
+    def __init__(self, a_min: float = contract.A_MIN, a_max: float = contract.A_MAX,
+                 hidden: int = contract.HIDDEN, edge_hidden: int = contract.EDGE_HIDDEN,
+                 relations: int = contract.RELATIONS) -> None:
+        if not a_min < a_max:
+            raise ValueError(f"need a_min < a_max, got a_min={a_min}, a_max={a_max}")
         # Gain ½ before tanh: the ReLU features share a large common component, so the seeded-init outputs
         # get a seed-specific offset; a smaller gain keeps most of them off saturation, where tanh is steep
         # and the golden comparison is sensitive to any runtime error.
-        self.decoder = _init_linear(nn.Linear(hidden, 1), 0.5)
+        super().__init__(contract.NODE_FEATURES, hidden, edge_hidden, relations, decoder_gain=0.5)
+        # Plain floats, not buffers: buffers would become extra ONNX initializers outside the contract;
+        # the bounds travel in the ONNX metadata instead.
+        self.a_min = float(a_min)
+        self.a_max = float(a_max)
 
     @property
     def action_mid(self) -> float:
@@ -225,5 +274,49 @@ class Actor(nn.Module):
         omega_part = torch.matmul(omega_code, weight[:, hidden:].transpose(0, 1)) + self.head.bias  # [B, H]
         return vehicle_part + omega_part.unsqueeze(1)
 
-    # The export traces `forward`; a packed training pass will be a separate method beside forward_dense.
+    def forward_packed(self, batch: PackedBatch) -> torch.Tensor:
+        """The training pass: acceleration per node [V] of a packed batch (no padding, so no mask)."""
+        pre_tanh = self.packed_output(batch, batch.nodes)
+        return self.action_mid + self.action_half_range * torch.tanh(pre_tanh)
+
+    # The export traces `forward`, so it must stay the contract's dense pass.
     forward = forward_dense
+
+
+class TwinCritic(nn.Module):
+    """TD3's two Q heads, Q(s, a, ω) = mean over the graph's nodes of a per-node q_i (0 for an empty graph).
+
+    Each head is a GraphTrunk of its own on [x_i ‖ a_i / a_scale]; a_scale = max(|a_min|, |a_max|) puts the
+    action on the node features' scale. Packed only: the critic is never exported.
+    """
+
+    def __init__(self, a_min: float = contract.A_MIN, a_max: float = contract.A_MAX,
+                 hidden: int = contract.HIDDEN, edge_hidden: int = contract.EDGE_HIDDEN,
+                 relations: int = contract.RELATIONS) -> None:
+        super().__init__()
+        if not a_min < a_max:
+            raise ValueError(f"need a_min < a_max, got a_min={a_min}, a_max={a_max}")
+        self.a_scale = max(abs(float(a_min)), abs(float(a_max)))
+        # Decoder gain 1: q is linear, unlike the actor's output there is no tanh to keep off saturation.
+        self.heads = nn.ModuleList(
+            GraphTrunk(contract.NODE_FEATURES + 1, hidden, edge_hidden, relations, decoder_gain=1.0)
+            for _ in range(2)
+        )
+
+    def _node_input(self, batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
+        if tuple(actions.shape) != (batch.num_nodes,):
+            raise ValueError(f"actions: expected shape [{batch.num_nodes}], got {list(actions.shape)}")
+        return torch.cat([batch.nodes, (actions / self.a_scale).unsqueeze(-1)], dim=-1)  # [V, 5]
+
+    def _q(self, head: GraphTrunk, batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
+        per_node = head.packed_output(batch, node_input)  # [V]
+        return batch.graph_mean.apply(per_node.unsqueeze(-1)).squeeze(-1)  # [G]
+
+    def forward(self, batch: PackedBatch, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """actions [V] -> (Q1 [G], Q2 [G])."""
+        node_input = self._node_input(batch, actions)
+        return self._q(self.heads[0], batch, node_input), self._q(self.heads[1], batch, node_input)
+
+    def q1(self, batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
+        """Q1 alone [G] (the actor loss needs only the first head)."""
+        return self._q(self.heads[0], batch, self._node_input(batch, actions))

@@ -44,7 +44,7 @@ use rsu_runtime::model::Policy;
 use serde::Serialize;
 
 use crate::closed_loop::{self, LoopConfig};
-use crate::metrics::{Trip, fairness_gap};
+use crate::metrics::TripMetrics;
 use crate::scenario::{self, JunctionControl, Powertrain, ScenarioSpec, TripInfo};
 
 /// Decision period, s (the policy's clock advances this much per call).
@@ -433,35 +433,27 @@ impl BaselineResult {
         let mut times: Vec<f64> = arrived.iter().map(|t| t.travel_time_s()).collect();
         times.sort_by(f64::total_cmp);
         let n = times.len();
-        let mean_travel_time_s = (n > 0).then(|| times.iter().sum::<f64>() / n as f64);
         let p95_travel_time_s = (n > 0).then(|| times[((0.95 * n as f64).ceil() as usize).clamp(1, n) - 1]);
-        let petrol: Vec<&&TripInfo> = arrived.iter().filter(|t| t.powertrain() == Some(Powertrain::Petrol)).collect();
+        let is_petrol = |t: &TripInfo| t.powertrain() == Some(Powertrain::Petrol);
+        let per_trip = TripMetrics::of(
+            arrived.iter().map(|t| (is_petrol(t), t.travel_time_s(), t.co2_mg.unwrap_or(0.0) / 1000.0)),
+        );
+        let petrol: Vec<&&TripInfo> = arrived.iter().filter(|t| is_petrol(t)).collect();
         let petrol_co2_g: f64 = petrol.iter().map(|t| t.co2_mg.unwrap_or(0.0) / 1000.0).sum();
         let petrol_time_s: f64 = petrol.iter().map(|t| t.duration_s).sum();
-        let co2_per_petrol_trip_g = (!petrol.is_empty()).then(|| petrol_co2_g / petrol.len() as f64);
         let mean_petrol_co2_g_s = (petrol_time_s > 0.0).then(|| petrol_co2_g / petrol_time_s);
         let total_time: f64 = times.iter().sum();
         let mean_speed_mps =
             (total_time > 0.0).then(|| arrived.iter().map(|t| t.route_length_m).sum::<f64>() / total_time);
-        let trips: Vec<Trip> = arrived
-            .iter()
-            .map(|t| Trip {
-                vehicle: t.id.clone(),
-                petrol: t.powertrain() == Some(Powertrain::Petrol),
-                planned_depart_s: t.planned_depart_s(),
-                arrival_s: t.arrival_s,
-                co2_mg: t.co2_mg.unwrap_or(0.0),
-            })
-            .collect();
         Self {
             name: name.to_string(),
             trips: n,
-            mean_travel_time_s,
+            mean_travel_time_s: per_trip.mean_travel_time_s,
             p95_travel_time_s,
-            co2_per_petrol_trip_g,
+            co2_per_petrol_trip_g: per_trip.co2_per_petrol_trip_g,
             mean_petrol_co2_g_s,
             mean_speed_mps,
-            fairness_gap_s: fairness_gap(&trips),
+            fairness_gap_s: per_trip.fairness_gap_s,
             collisions,
         }
     }

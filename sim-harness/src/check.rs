@@ -24,19 +24,52 @@ pub const REFERENCE_CRASHES_PER_1000: f64 = 8.0;
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Expectations {
     /// Lowest acceptable hypervolume (paper definition, paper scenario; reference definition, reference).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_hypervolume: Option<f64>,
     /// Most acceptable collisions over the whole sweep.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub max_collisions: Option<usize>,
     /// Fewest acceptable Pareto policies.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub min_front_size: Option<usize>,
+    /// The sweep the expectations were measured on: hypervolume and collisions grow with the simulated time,
+    /// so `check` says when a report ran another sweep (the guards are then not comparable).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measured_on: Option<Sweep>,
+}
+
+/// What makes two sweeps' hypervolumes and collision counts comparable.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Sweep {
+    /// Number of ω values.
+    pub omegas: usize,
+    /// Episodes per ω.
+    pub episodes: usize,
+    /// Simulated seconds per run (paper scenario).
+    pub duration_s: f64,
+    /// Experiment seed.
+    pub seed: u64,
+    /// Safety shield on.
+    pub shield: bool,
+}
+
+impl Sweep {
+    /// The sweep `report` ran.
+    pub fn of(report: &Report) -> Self {
+        let c = &report.config;
+        let duration_s = if c.scenario == EvalScenario::Paper { c.duration_s } else { 0.0 };
+        Sweep { omegas: c.omegas, episodes: c.episodes_per_omega(), duration_s, seed: c.seed, shield: c.shield }
+    }
 }
 
 /// `onnx/metrics.json`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MetricsFile {
     /// Expectations on the paper scenario.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub paper: Option<Expectations>,
     /// Expectations on the reference scenario.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reference: Option<Expectations>,
 }
 
@@ -110,6 +143,25 @@ pub fn check(report: &Report, metrics: Option<&MetricsFile>) -> Vec<Claim> {
         false,
     );
     if let Some(e) = expectations {
+        if let Some(measured) = &e.measured_on {
+            let ran = Sweep::of(report);
+            let describe = |s: &Sweep| {
+                format!(
+                    "{} ω × {} episode(s), {} s, seed {}, shield {}",
+                    s.omegas,
+                    s.episodes,
+                    s.duration_s,
+                    s.seed,
+                    if s.shield { "on" } else { "off" }
+                )
+            };
+            let (same, figure) = if ran == *measured {
+                (true, describe(&ran))
+            } else {
+                (false, format!("{} vs {}: the guards below compare unlike runs", describe(&ran), describe(measured)))
+            };
+            claim("same sweep as metrics.json", figure, same, false);
+        }
         if let Some(min) = e.min_hypervolume {
             claim(
                 "hypervolume ≥ metrics.json",
@@ -131,6 +183,63 @@ pub fn check(report: &Report, metrics: Option<&MetricsFile>) -> Vec<Claim> {
         }
     }
     claims
+}
+
+/// Margin of [`Expectations::from_report`]'s hypervolume floor: 95 % of the measured value. The sweep is
+/// deterministic for one build, seed and SUMO version, so the margin only has to absorb legitimate drift
+/// (another SUMO release, float differences between platforms or backends), which moves the hypervolume by far
+/// less than 5 %, while a policy or shield regression moves it by more.
+pub const HYPERVOLUME_MARGIN: f64 = 0.95;
+/// Collisions allowed above the measured count: one or two events can come and go with the same drift (every
+/// committed run has one collision, see the README), whereas a shield regression adds about ten per run.
+pub const COLLISION_SLACK: usize = 2;
+/// Pareto policies allowed fewer than measured: a policy whose point is nearly collinear with its neighbours
+/// can leave the front through a tiny change; losing two means the trade-off itself has changed.
+pub const FRONT_SIZE_SLACK: usize = 1;
+
+impl Expectations {
+    /// The expectations a report sets for later reports of the same scenario, with the margins above; the
+    /// hypervolume floor is rounded down to 3 decimals to stay readable in the file.
+    pub fn from_report(report: &Report) -> Self {
+        let front = match report.config.scenario {
+            EvalScenario::Paper => &report.fronts.paper,
+            EvalScenario::Reference => &report.fronts.reference,
+        };
+        let collisions: usize = report.records.iter().map(|r| r.collisions).sum();
+        let size = front.indices.len();
+        Expectations {
+            min_hypervolume: Some((front.hypervolume * HYPERVOLUME_MARGIN * 1000.0).floor() / 1000.0)
+                .filter(|hv| hv.is_finite()),
+            max_collisions: Some(collisions + COLLISION_SLACK),
+            // Never below one policy when the report had one: an empty front must still fail.
+            min_front_size: Some(size.saturating_sub(FRONT_SIZE_SLACK).max(size.min(1))),
+            measured_on: Some(Sweep::of(report)),
+        }
+    }
+}
+
+/// Sets the expectations of `report`'s scenario in the metrics file at `path` from `report`, keeping the other
+/// scenario's entry, and writes it atomically; returns what the file now holds. A file that exists but is not
+/// a metrics file is an error rather than overwritten (it may be someone's edit).
+pub fn write_metrics(path: &Path, report: &Report) -> Result<MetricsFile, String> {
+    let mut file = match std::fs::read_to_string(path) {
+        Ok(text) => serde_json::from_str(&text)
+            .map_err(|e| format!("{}: not a metrics file ({e}); fix or remove it first", path.display()))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => MetricsFile::default(),
+        Err(e) => return Err(format!("{}: {e}", path.display())),
+    };
+    let expectations = Some(Expectations::from_report(report));
+    match report.config.scenario {
+        EvalScenario::Paper => file.paper = expectations,
+        EvalScenario::Reference => file.reference = expectations,
+    }
+    let json = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())? + "\n";
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    rsu_runtime::onnx::write_atomically(path, json.as_bytes())
+        .map_err(|e| format!("writing {}: {e}", path.display()))?;
+    Ok(file)
 }
 
 /// Reads a report and, if the file exists, `metrics.json`; clear errors otherwise.

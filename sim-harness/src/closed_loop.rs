@@ -236,11 +236,15 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
 
 impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     fn start(prepared: &'s Prepared, config: &LoopConfig, policy: P) -> Result<Self, String> {
-        let launch = LaunchConfig { gui: prepared.gui, ..LaunchConfig::new() }
+        let mut launch = LaunchConfig { gui: prepared.gui, ..LaunchConfig::new() }
             .arg("-c")
             .arg(prepared.files.config.as_os_str())
             .arg("--log")
             .arg(prepared.work_dir.join("sumo.log").as_os_str());
+        if prepared.gui {
+            // Play at once and close at the end, so an eval sweep of many jobs needs no clicks.
+            launch = launch.args(["--start", "--quit-on-end"]);
+        }
         let mut sumo = Sumo::launch(&launch).map_err(|e| format!("starting SUMO: {e}"))?;
         sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, VEHICLE_VARS).map_err(|e| e.to_string())?;
         {

@@ -27,6 +27,7 @@ use rsu_runtime::onnx::write_atomically;
 use serde::{Deserialize, Serialize};
 
 use crate::closed_loop::{self, LoopConfig, RunResult};
+use crate::metrics::TripMetrics;
 use crate::pareto::{self, Clustering, LinearFit, Point};
 use crate::scenario::{self, ScenarioSpec};
 use crate::sumo_map;
@@ -81,6 +82,10 @@ pub struct EvalConfig {
     pub out_dir: PathBuf,
     /// Keep each job's SUMO files.
     pub keep: bool,
+    /// Run each job in sumo-gui for a person to watch: one job at a time (one window), and finished jobs are
+    /// rerun rather than reused, since there would be nothing to watch. Absent from older reports.
+    #[serde(default)]
+    pub gui: bool,
 }
 
 impl EvalConfig {
@@ -91,6 +96,11 @@ impl EvalConfig {
             1 => vec![0.0],
             n => (0..n).map(|i| i as f32 / (n - 1) as f32).collect(),
         }
+    }
+
+    /// Worker threads actually used: one under `gui`, so that one sumo-gui window is open at a time.
+    pub fn workers(&self) -> usize {
+        if self.gui { 1 } else { self.jobs }
     }
 
     /// Episodes per ω actually run.
@@ -313,11 +323,6 @@ fn ratio(num: f64, den: usize) -> Option<f64> {
     (den > 0).then(|| num / den as f64)
 }
 
-fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
-    let (s, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
-    ratio(s, n)
-}
-
 impl OmegaRecord {
     /// Pools the jobs of one ω.
     pub fn pool(index: usize, omega: f32, jobs: &[&JobResult]) -> Self {
@@ -325,8 +330,7 @@ impl OmegaRecord {
         let count = |f: fn(&JobResult) -> usize| jobs.iter().map(|j| f(j)).sum::<usize>();
         let steps = count(|j| j.steps_with_vehicles);
         let trips: Vec<&TripSummary> = jobs.iter().flat_map(|j| j.trips.iter()).collect();
-        let petrol_trips = trips.iter().filter(|t| t.petrol).count();
-        let mean_tt = |petrol: bool| mean(trips.iter().filter(|t| t.petrol == petrol).map(|t| t.travel_time_s));
+        let per_trip = TripMetrics::of(trips.iter().map(|t| (t.petrol, t.travel_time_s, t.co2_g)));
         let mean_speed_mps = ratio(sum(|j| j.speed_sum), count(|j| j.vehicle_steps));
         let mean_petrol_co2_g_s = ratio(sum(|j| j.petrol_co2_mg) / 1000.0 / DT_S, count(|j| j.petrol_vehicle_steps));
         let ref_mean_speed_mps = ratio(sum(|j| j.step_mean_speed_sum), steps);
@@ -348,12 +352,12 @@ impl OmegaRecord {
             collisions,
             crash_steps: count(|j| j.crash_steps),
             crashes_per_1000_episodes: ratio(collisions as f64 * 1000.0, jobs.len()).unwrap_or(0.0),
-            trips: trips.len(),
-            petrol_trips,
-            electric_trips: trips.len() - petrol_trips,
-            mean_travel_time_s: mean(trips.iter().map(|t| t.travel_time_s)),
-            co2_per_petrol_trip_g: mean(trips.iter().filter(|t| t.petrol).map(|t| t.co2_g)),
-            fairness_gap_s: mean_tt(true).zip(mean_tt(false)).map(|(p, e)| p - e),
+            trips: per_trip.trips,
+            petrol_trips: per_trip.petrol_trips,
+            electric_trips: per_trip.trips - per_trip.petrol_trips,
+            mean_travel_time_s: per_trip.mean_travel_time_s,
+            co2_per_petrol_trip_g: per_trip.co2_per_petrol_trip_g,
+            fairness_gap_s: per_trip.fairness_gap_s,
             trip_mean_speeds_mps: trips.iter().filter_map(|t| t.mean_speed_mps).collect(),
             trip_co2_g: trips.iter().filter(|t| t.petrol).map(|t| t.co2_g).collect(),
             paper_point: mean_speed_mps.zip(mean_petrol_co2_g_s).map(|(v, c)| (v, -c)),
@@ -561,7 +565,7 @@ where
                 model: config.model.clone(),
             };
             let file = jobs_dir.join(format!("{}.json", job_name(i, e)));
-            let reused = read_job(&file, &key);
+            let reused = if config.gui { None } else { read_job(&file, &key) };
             if reused.is_none() {
                 todo.push(Job { omega_index: i, episode: e, key, file });
             }
@@ -577,7 +581,10 @@ where
     let done = AtomicUsize::new(0);
     let finished: Mutex<Vec<(usize, JobResult)>> = Mutex::new(Vec::new());
     let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
-    let workers = config.jobs.min(todo.len()).max(1);
+    if config.gui && config.jobs > 1 {
+        eprintln!("[eval] sumo-gui: running the {} jobs one at a time", todo.len());
+    }
+    let workers = config.workers().min(todo.len()).max(1);
     std::thread::scope(|scope| {
         for _ in 0..workers {
             let builder = std::thread::Builder::new().name("eval-worker".into()).stack_size(64 << 20);
@@ -594,7 +601,7 @@ where
                             omega: job.key.omega,
                             shield: config.shield,
                             work_dir: work_dir.clone(),
-                            gui: false,
+                            gui: config.gui,
                         };
                         let plan = scenario::plan(&spec, job.key.seed)?;
                         let routes: HashMap<String, u8> = plan.into_iter().map(|v| (v.id, v.path)).collect();

@@ -13,4 +13,5 @@ pub mod scenes;
 pub mod serve;
 pub mod sumo_map;
 pub mod traci;
+pub mod training;
 pub mod xml;

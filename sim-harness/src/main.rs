@@ -6,16 +6,19 @@
 //! - `map`: build a scenario's SUMO network with netconvert and write its intersection map (postcard);
 //! - `eval`: evaluate a policy over an ω sweep in real SUMO (Pareto fronts, hypervolumes, clusters, Δ_F trend);
 //! - `select`: pick the fairest Pareto policy of an evaluation report within CO₂ and speed limits;
+//! - `check`: a report against the paper's claims and `onnx/metrics.json` (`--write-metrics` sets it from a report);
+//! - `plot-training`: the trainer's per-seed evaluation logs as curves with the mean and its 95 % band;
 //! - `serve --stdio`: the closed loop as a learner's environment over the protocol of `PROTOCOL.md`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::Mutex;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use rsu_runtime::graph::N_MAX;
+use rsu_runtime::graph::{E_MAX, Graph, N_MAX};
 use rsu_runtime::map::{ConflictKind, IntersectionMap};
 use rsu_runtime::model::{NativeActor, Policy};
-use rsu_runtime::onnx::{OnnxFile, write_atomically};
+use rsu_runtime::onnx::{HostWeights, OnnxError, OnnxFile, write_atomically};
 use rsu_runtime::shield::{Shield, ShieldConfig, Verdict};
 use rsu_runtime::tract::TractPolicy;
 use serde::Serialize;
@@ -72,6 +75,110 @@ enum OnOff {
     Off,
 }
 
+/// The flags `run` and `eval` share, declared once so that both read them alike.
+#[derive(clap::Args)]
+struct SimArgs {
+    /// Exported actor.
+    #[arg(long, default_value = "onnx/pareto.onnx")]
+    model: PathBuf,
+    /// `paper` (continuous 1200 veh/h) or `reference` (4-vehicle episodes: one for `run`, `--episodes` per ω
+    /// for `eval`).
+    #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
+    scenario: ScenarioName,
+    /// Simulated seconds per run (paper scenario).
+    #[arg(long, default_value_t = 300.0)]
+    duration: f64,
+    /// Experiment seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Inference backend.
+    #[arg(long, value_enum, default_value_t = Backend::Native)]
+    backend: Backend,
+    /// Safety shield.
+    #[arg(long, value_enum, default_value_t = OnOff::On)]
+    shield: OnOff,
+    /// Watch it in sumo-gui (`eval` then runs its jobs one at a time and reruns finished ones).
+    #[arg(long)]
+    gui: bool,
+}
+
+impl Backend {
+    /// The name recorded in reports and printed by `infer`.
+    fn label(self) -> &'static str {
+        match self {
+            Backend::Native => "native",
+            Backend::Tract => "tract",
+        }
+    }
+}
+
+/// A model file read once for one backend; [`LoadedPolicy::instance`] makes policies from it (one per
+/// closed loop: `eval` needs one per job, on the job's own thread).
+enum LoadedPolicy {
+    Native(HostWeights),
+    /// tract's plan is built from the file; the one built to validate it is handed out first.
+    Tract {
+        path: PathBuf,
+        first: Mutex<Option<Box<TractPolicy>>>,
+    },
+}
+
+/// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name.
+fn load_policy(model: &Path, backend: Backend) -> Result<LoadedPolicy, String> {
+    let named = |e: OnnxError| format!("{}: {e}", model.display());
+    Ok(match backend {
+        Backend::Native => LoadedPolicy::Native(OnnxFile::read(model).and_then(|f| f.weights()).map_err(named)?),
+        Backend::Tract => LoadedPolicy::Tract {
+            path: model.to_path_buf(),
+            first: Mutex::new(Some(Box::new(TractPolicy::from_path(model).map_err(named)?))),
+        },
+    })
+}
+
+impl LoadedPolicy {
+    fn instance(&self) -> Result<AnyPolicy<'_>, String> {
+        Ok(match self {
+            LoadedPolicy::Native(weights) => AnyPolicy::Native(Box::new(NativeActor::new(weights.view()))),
+            LoadedPolicy::Tract { path, first } => {
+                let cached = first.lock().unwrap_or_else(|e| e.into_inner()).take();
+                let policy = match cached {
+                    Some(policy) => policy,
+                    None => Box::new(TractPolicy::from_path(path).map_err(|e| format!("{}: {e}", path.display()))?),
+                };
+                AnyPolicy::Tract(policy)
+            }
+        })
+    }
+}
+
+/// Either backend behind one type, so each command is written once. Boxed: the native actor's activations
+/// are large for a thread's stack.
+enum AnyPolicy<'w> {
+    Native(Box<NativeActor<'w, N_MAX>>),
+    Tract(Box<TractPolicy>),
+}
+
+impl<const E: usize> Policy<N_MAX, E> for AnyPolicy<'_> {
+    type Error = String;
+
+    fn infer(&mut self, graph: &Graph<N_MAX, E>, out: &mut [f32; N_MAX]) -> Result<(), String> {
+        match self {
+            AnyPolicy::Native(actor) => {
+                let Ok(()) = actor.infer(graph, out);
+                Ok(())
+            }
+            AnyPolicy::Tract(policy) => policy.infer(graph, out).map_err(|e| format!("tract: {e:#}")),
+        }
+    }
+
+    fn bounds(&self) -> (f32, f32) {
+        match self {
+            AnyPolicy::Native(actor) => Policy::<N_MAX, E>::bounds(&**actor),
+            AnyPolicy::Tract(policy) => Policy::<N_MAX, E>::bounds(&**policy),
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Write the native runtime's weight blob from an ONNX file.
@@ -92,33 +199,14 @@ enum Command {
     /// One closed-loop run in real SUMO: every decision through the RSU runtime; writes DIR/run.json,
     /// DIR/trips.csv and DIR/steps.csv.
     Run {
-        /// Exported actor.
-        #[arg(long, default_value = "onnx/pareto.onnx")]
-        model: PathBuf,
-        /// `paper` (continuous 1200 veh/h) or `reference` (one 4-vehicle episode).
-        #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
-        scenario: ScenarioName,
-        /// Simulated seconds (paper scenario).
-        #[arg(long, default_value_t = 300.0)]
-        duration: f64,
+        #[command(flatten)]
+        sim: SimArgs,
         /// Trade-off weight ω ∈ [0, 1].
         #[arg(long, default_value_t = 0.5)]
         omega: f32,
-        /// Experiment seed.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Inference backend.
-        #[arg(long, value_enum, default_value_t = Backend::Native)]
-        backend: Backend,
-        /// Safety shield.
-        #[arg(long, value_enum, default_value_t = OnOff::On)]
-        shield: OnOff,
         /// Output folder.
         #[arg(long, default_value = "results/run")]
         out: PathBuf,
-        /// Watch it in sumo-gui.
-        #[arg(long)]
-        gui: bool,
     },
     /// Print a policy's actions for one recorded scene (`{"omega": w, "reports": [...]}`) as JSON.
     Infer {
@@ -153,33 +241,17 @@ enum Command {
     /// Evaluate a policy over an ω sweep in real SUMO; writes DIR/report.json, DIR/per_omega.csv and
     /// DIR/front.csv, keeps each finished job in DIR/jobs/ and reuses it on rerun.
     Eval {
-        /// Exported actor.
-        #[arg(long, default_value = "onnx/pareto.onnx")]
-        model: PathBuf,
-        /// `paper` (one continuous run per ω) or `reference` (K 4-vehicle episodes per ω).
-        #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
-        scenario: ScenarioName,
+        #[command(flatten)]
+        sim: SimArgs,
         /// Number of ω values, linspace(0, 1, N).
         #[arg(long, default_value_t = 11)]
         omegas: usize,
         /// Episodes per ω (reference scenario).
         #[arg(long, default_value_t = 10, conflicts_with = "duration")]
         episodes: usize,
-        /// Simulated seconds per ω (paper scenario).
-        #[arg(long, default_value_t = 300.0)]
-        duration: f64,
-        /// Experiment seed.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Inference backend.
-        #[arg(long, value_enum, default_value_t = Backend::Native)]
-        backend: Backend,
-        /// Safety shield.
-        #[arg(long, value_enum, default_value_t = OnOff::On)]
-        shield: OnOff,
-        /// Parallel SUMO runs.
-        #[arg(long, default_value_t = 2)]
-        jobs: usize,
+        /// Parallel SUMO runs [default: 2; with --gui, 1].
+        #[arg(long)]
+        jobs: Option<usize>,
         /// Output folder.
         #[arg(long, default_value = "results/eval")]
         out: PathBuf,
@@ -190,8 +262,6 @@ enum Command {
         #[arg(long)]
         baselines: Option<PathBuf>,
     },
-    /// Pick the fairest (smallest |Δ_F|) Pareto policy (paper definition) of an evaluation report whose mean
-    /// petrol CO₂ and mean speed meet the limits; exits 2 when none does.
     /// Compare an eval report with the paper's claims, the reference's numbers and `onnx/metrics.json`;
     /// exits 1 on a regression against `metrics.json`.
     Check {
@@ -201,7 +271,13 @@ enum Command {
         /// Committed expectations (skipped when the file does not exist).
         #[arg(long, default_value = "onnx/metrics.json")]
         metrics: PathBuf,
+        /// First set the report's scenario's expectations in this file from the report (margins in
+        /// `sim_harness::check`), keeping the other scenario's, then check against it.
+        #[arg(long, value_name = "METRICS")]
+        write_metrics: Option<PathBuf>,
     },
+    /// Pick the fairest (smallest |Δ_F|) Pareto policy (paper definition) of an evaluation report whose mean
+    /// petrol CO₂ and mean speed meet the limits; exits 2 when none does.
     Select {
         /// `report.json` written by `eval`.
         #[arg(long)]
@@ -230,6 +306,17 @@ enum Command {
         fcfs_no_shield: bool,
         /// Output folder.
         #[arg(long, default_value = "results/baselines")]
+        out: PathBuf,
+    },
+    /// Plot the trainer's evaluation logs (CSV, one per seed; columns step, hypervolume, collisions,
+    /// front_size): writes DIR/training_hypervolume.svg and DIR/training_crashes.svg, each seed faint, the mean
+    /// over seeds at the steps all logs share and its 95 % confidence band.
+    PlotTraining {
+        /// A training log; repeat for each seed.
+        #[arg(long = "log", required = true)]
+        logs: Vec<PathBuf>,
+        /// Output folder.
+        #[arg(long, default_value = "results/training")]
         out: PathBuf,
     },
     /// Serve the closed loop to a learner over the binary protocol of sim-harness/PROTOCOL.md (length-prefixed
@@ -287,29 +374,27 @@ fn run(cli: Cli) -> Result<(), String> {
             write_atomically(&out, json.as_bytes()).map_err(|e| format!("writing {}: {e}", out.display()))?;
             eprintln!("wrote {} scenes to {}", golden.scenes.len(), out.display());
         }
-        Command::Run { model, scenario, duration, omega, seed, backend, shield, out, gui } => {
+        Command::Run { sim, omega, out } => {
             if !(0.0..=1.0).contains(&omega) {
                 return Err(format!("--omega must lie in [0, 1], got {omega}"));
             }
-            if !(duration.is_finite() && duration > 0.0) {
-                return Err(format!("--duration must be a positive number of seconds, got {duration}"));
+            if !(sim.duration.is_finite() && sim.duration > 0.0) {
+                return Err(format!("--duration must be a positive number of seconds, got {}", sim.duration));
             }
-            let spec = match scenario {
-                ScenarioName::Paper => ScenarioSpec::paper().with_duration_s(duration),
+            let spec = match sim.scenario {
+                ScenarioName::Paper => ScenarioSpec::paper().with_duration_s(sim.duration),
                 ScenarioName::Reference => ScenarioSpec::reference(),
             };
-            let config = LoopConfig { spec, seed, omega, shield: shield == OnOff::On, work_dir: out.join("sumo"), gui };
-            let result = match backend {
-                Backend::Native => {
-                    let file = OnnxFile::read(&model).map_err(|e| format!("{}: {e}", model.display()))?;
-                    let weights = file.weights().map_err(|e| format!("{}: {e}", model.display()))?;
-                    closed_loop::run(&config, NativeActor::<N_MAX>::new(weights.view()))?
-                }
-                Backend::Tract => {
-                    let policy = TractPolicy::from_path(&model).map_err(|e| format!("{}: {e}", model.display()))?;
-                    closed_loop::run(&config, policy)?
-                }
+            let config = LoopConfig {
+                spec,
+                seed: sim.seed,
+                omega,
+                shield: sim.shield == OnOff::On,
+                work_dir: out.join("sumo"),
+                gui: sim.gui,
             };
+            let policy = load_policy(&sim.model, sim.backend)?;
+            let result = closed_loop::run(&config, policy.instance()?)?;
             write_run(&out, &result)?;
             println!(
                 "{} steps in {:.1} s ({:.0} steps/s); {} trips, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions; wrote {}",
@@ -331,20 +416,10 @@ fn run(cli: Cli) -> Result<(), String> {
             let map = IntersectionMap::paper();
             let graph = scenes::scene_graph(&map, &scene_value).map_err(|e| format!("{}: {e}", scene.display()))?;
             let mut proposed = [0.0f32; N_MAX];
-            let bounds = match backend {
-                Backend::Native => {
-                    let file = OnnxFile::read(&model).map_err(|e| format!("{}: {e}", model.display()))?;
-                    let weights = file.weights().map_err(|e| format!("{}: {e}", model.display()))?;
-                    let mut actor = Box::new(NativeActor::<N_MAX>::new(weights.view()));
-                    let Ok(()) = actor.infer(&graph, &mut proposed);
-                    Policy::<N_MAX, { rsu_runtime::graph::E_MAX }>::bounds(&*actor)
-                }
-                Backend::Tract => {
-                    let mut policy = TractPolicy::from_path(&model).map_err(|e| format!("{}: {e}", model.display()))?;
-                    policy.infer(&graph, &mut proposed).map_err(|e| format!("tract: {e:#}"))?;
-                    Policy::<N_MAX, { rsu_runtime::graph::E_MAX }>::bounds(&policy)
-                }
-            };
+            let loaded = load_policy(&model, backend)?;
+            let mut policy = loaded.instance()?;
+            policy.infer(&graph, &mut proposed)?;
+            let bounds = Policy::<N_MAX, E_MAX>::bounds(&policy);
             let mut shield =
                 Box::new(Shield::<N_MAX>::new(ShieldConfig::new(map.speed_limit_mps(), bounds.0, bounds.1)));
             let mut verdicts = [Verdict::Advise(0.0); N_MAX];
@@ -369,65 +444,52 @@ fn run(cli: Cli) -> Result<(), String> {
             let kept: Vec<u32> = graph.nodes().iter().map(|n| n.vehicle.id).collect();
             let over_capacity =
                 scene_value.reports.iter().map(|r| r.vehicle_id).filter(|id| !kept.contains(id)).collect();
-            let out = InferOutput {
-                backend: format!("{backend:?}").to_lowercase(),
-                omega: graph.omega(),
-                actions,
-                over_capacity,
-            };
+            let out =
+                InferOutput { backend: backend.label().to_string(), omega: graph.omega(), actions, over_capacity };
             println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
         }
-        Command::Eval {
-            model,
-            scenario,
-            omegas,
-            episodes,
-            duration,
-            seed,
-            backend,
-            shield,
-            jobs,
-            out,
-            keep,
-            baselines,
-        } => {
+        Command::Eval { sim, omegas, episodes, jobs, out, keep, baselines } => {
+            if sim.gui {
+                let ignored = jobs.filter(|&j| j > 1).map(|j| format!(" (--jobs {j} ignored)")).unwrap_or_default();
+                eprintln!("[eval] --gui: the jobs run one at a time in sumo-gui, finished ones are rerun{ignored}");
+            }
+            let jobs = if sim.gui { 1 } else { jobs.unwrap_or(2) };
             let baselines = read_baselines(baselines.as_deref())?;
             let config = EvalConfig {
-                scenario: match scenario {
+                scenario: match sim.scenario {
                     ScenarioName::Paper => EvalScenario::Paper,
                     ScenarioName::Reference => EvalScenario::Reference,
                 },
                 omegas,
                 episodes,
-                duration_s: duration,
-                seed,
-                backend: format!("{backend:?}").to_lowercase(),
-                model: model.display().to_string(),
-                shield: shield == OnOff::On,
+                duration_s: sim.duration,
+                seed: sim.seed,
+                backend: sim.backend.label().to_string(),
+                model: sim.model.display().to_string(),
+                shield: sim.shield == OnOff::On,
                 jobs,
                 out_dir: out.clone(),
                 keep,
+                gui: sim.gui,
             };
-            let report = match backend {
-                Backend::Native => {
-                    let file = OnnxFile::read(&model).map_err(|e| format!("{}: {e}", model.display()))?;
-                    let weights = file.weights().map_err(|e| format!("{}: {e}", model.display()))?;
-                    eval::run_eval(&config, || Ok(NativeActor::<N_MAX>::new(weights.view())))?
-                }
-                Backend::Tract => {
-                    // Fail early on a bad file rather than in every job.
-                    TractPolicy::from_path(&model).map_err(|e| format!("{}: {e}", model.display()))?;
-                    eval::run_eval(&config, || {
-                        TractPolicy::from_path(&model).map_err(|e| format!("{}: {e}", model.display()))
-                    })?
-                }
-            };
+            let policy = load_policy(&sim.model, sim.backend)?;
+            let report = eval::run_eval(&config, || policy.instance())?;
             for plot in eval::write_plots(&out, &report, &baselines)? {
                 eprintln!("wrote {}", plot.display());
             }
             print_eval_summary(&report, &out);
         }
-        Command::Check { report, metrics } => {
+        Command::Check { report, metrics, write_metrics } => {
+            let metrics = match write_metrics {
+                Some(path) => {
+                    let (report_value, _) = sim_harness::check::load(&report, &path)?;
+                    let written = sim_harness::check::write_metrics(&path, &report_value)?;
+                    let json = serde_json::to_string(&written).map_err(|e| e.to_string())?;
+                    eprintln!("wrote {}: {json}", path.display());
+                    path
+                }
+                None => metrics,
+            };
             let (report_value, metrics_value) = sim_harness::check::load(&report, &metrics)?;
             if metrics_value.is_none() {
                 println!("(no {}: only claims and reference numbers are checked)", metrics.display());
@@ -501,6 +563,27 @@ fn run(cli: Cli) -> Result<(), String> {
         }
         Command::Baselines { scenario, duration, seed, fcfs_no_shield, out } => {
             run_baselines(scenario, duration, seed, fcfs_no_shield, &out)?;
+        }
+        Command::PlotTraining { logs, out } => {
+            let plots = sim_harness::training::plot_training(&logs, &out)?;
+            for note in &plots.notes {
+                eprintln!("note: {note}");
+            }
+            for log in &plots.logs {
+                let last = log.steps.len() - 1;
+                println!(
+                    "{}: {} evaluations, last at step {}: hypervolume {:.4}, {} collisions, front size {}",
+                    log.path.display(),
+                    log.steps.len(),
+                    log.steps[last],
+                    log.hypervolume[last],
+                    log.collisions[last],
+                    log.front_size[last]
+                );
+            }
+            for path in &plots.written {
+                eprintln!("wrote {}", path.display());
+            }
         }
         Command::Serve { stdio, work_dir, a_min, a_max } => {
             if !stdio {

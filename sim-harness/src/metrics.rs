@@ -108,11 +108,47 @@ impl Trip {
 /// `Δ_F` over unique trips: mean petrol travel time minus mean electric travel time, s; `None` without a
 /// trip of each kind.
 pub fn fairness_gap(trips: &[Trip]) -> Option<f64> {
-    let mean = |petrol: bool| {
-        let times: Vec<f64> = trips.iter().filter(|t| t.petrol == petrol).map(Trip::travel_time_s).collect();
-        (!times.is_empty()).then(|| times.iter().sum::<f64>() / times.len() as f64)
-    };
-    Some(mean(true)? - mean(false)?)
+    TripMetrics::of(trips.iter().map(|t| (t.petrol, t.travel_time_s(), t.co2_mg / 1000.0))).fairness_gap_s
+}
+
+/// The per-trip figures every summary reports (a run, an ω of the sweep, a baseline), computed in one place so
+/// that they are defined alike.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TripMetrics {
+    /// Trips.
+    pub trips: usize,
+    /// Petrol trips.
+    pub petrol_trips: usize,
+    /// Mean travel time, s.
+    pub mean_travel_time_s: Option<f64>,
+    /// Mean CO₂ per petrol trip, g.
+    pub co2_per_petrol_trip_g: Option<f64>,
+    /// `Δ_F`: mean petrol minus mean electric travel time, s.
+    pub fairness_gap_s: Option<f64>,
+}
+
+impl TripMetrics {
+    /// From `(petrol, travel time s, CO₂ g)` per trip; sums run in the given order.
+    pub fn of(trips: impl IntoIterator<Item = (bool, f64, f64)>) -> Self {
+        let (mut all, mut petrol, mut electric, mut co2) = ((0.0, 0usize), (0.0, 0usize), (0.0, 0usize), 0.0);
+        for (is_petrol, time_s, co2_g) in trips {
+            all = (all.0 + time_s, all.1 + 1);
+            if is_petrol {
+                petrol = (petrol.0 + time_s, petrol.1 + 1);
+                co2 += co2_g;
+            } else {
+                electric = (electric.0 + time_s, electric.1 + 1);
+            }
+        }
+        let mean = |(sum, n): (f64, usize)| (n > 0).then(|| sum / n as f64);
+        TripMetrics {
+            trips: all.1,
+            petrol_trips: petrol.1,
+            mean_travel_time_s: mean(all),
+            co2_per_petrol_trip_g: mean((co2, petrol.1)),
+            fairness_gap_s: mean(petrol).zip(mean(electric)).map(|(p, e)| p - e),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -158,5 +194,17 @@ mod tests {
         let trips = [trip(true, 20.0), trip(true, 30.0), trip(false, 18.0)];
         assert!((fairness_gap(&trips).unwrap() - 7.0).abs() < 1e-12);
         assert_eq!(fairness_gap(&trips[..2]), None);
+    }
+
+    #[test]
+    fn trip_metrics_by_hand() {
+        let m = TripMetrics::of([(true, 20.0, 30.0), (false, 10.0, 0.0), (true, 30.0, 50.0)]);
+        assert_eq!((m.trips, m.petrol_trips), (3, 2));
+        assert_eq!(
+            (m.mean_travel_time_s, m.co2_per_petrol_trip_g, m.fairness_gap_s),
+            (Some(20.0), Some(40.0), Some(15.0))
+        );
+        assert_eq!(TripMetrics::of([]), TripMetrics::default());
+        assert_eq!(TripMetrics::of([(false, 5.0, 0.0)]).co2_per_petrol_trip_g, None);
     }
 }

@@ -277,7 +277,12 @@ impl Area {
 enum Swatch {
     Dot(&'static str),
     Marker(usize),
-    Line { colour: &'static str, dash: Option<&'static str> },
+    Line {
+        colour: &'static str,
+        dash: Option<&'static str>,
+    },
+    /// A thin translucent line (one of many runs).
+    FaintLine(&'static str),
     Band(&'static str),
     LineBand(&'static str),
     Text,
@@ -323,6 +328,14 @@ fn draw_legend(out: &mut String, x: f64, y: f64, entries: &[Entry]) {
                 let _ = write!(
                     out,
                     r#"<line class="legend-swatch" x1="{:.1}" y1="{cy:.1}" x2="{:.1}" y2="{cy:.1}" stroke="{colour}" stroke-width="2"{d}/>"#,
+                    sx - 9.0,
+                    sx + 9.0
+                );
+            }
+            Swatch::FaintLine(c) => {
+                let _ = write!(
+                    out,
+                    r#"<line class="legend-swatch" x1="{:.1}" y1="{cy:.1}" x2="{:.1}" y2="{cy:.1}" stroke="{c}" stroke-width="1.2" stroke-opacity="0.35"/>"#,
                     sx - 9.0,
                     sx + 9.0
                 );
@@ -518,6 +531,35 @@ fn draw_x_axis(out: &mut String, a: &Area, ax: &Axis, label: &str) {
     );
 }
 
+/// Title, clip rectangle and y axis: what every plot kind starts with.
+fn canvas(title: &str, area: &Area, ya: &Axis, y_label: &str) -> String {
+    let mut out = begin(title);
+    clip_def(&mut out, area);
+    draw_y_axis(&mut out, area, ya, y_label);
+    out
+}
+
+/// [`canvas`] with the x axis too, and the clipped group the data goes in (closed by [`finish_xy`]).
+fn xy_canvas(title: &str, area: &Area, (xa, ya): (&Axis, &Axis), (x_label, y_label): (&str, &str)) -> String {
+    let mut out = canvas(title, area, ya, y_label);
+    draw_x_axis(&mut out, area, xa, x_label);
+    out.push_str(r#"<g clip-path="url(#plot-area)">"#);
+    out
+}
+
+/// Frame and legend on top of the data, and the document's end.
+fn finish_plot(mut out: String, area: &Area, legend: &[Entry]) -> String {
+    draw_frame(&mut out, area);
+    draw_legend(&mut out, area.r + 12.0, area.t, legend);
+    finish(out)
+}
+
+/// Closes [`xy_canvas`]'s clipped group, then [`finish_plot`].
+fn finish_xy(mut out: String, area: &Area, legend: &[Entry]) -> String {
+    out.push_str("</g>");
+    finish_plot(out, area, legend)
+}
+
 fn draw_frame(out: &mut String, a: &Area) {
     let _ = write!(
         out,
@@ -646,12 +688,7 @@ pub fn pareto_svg_with(
     }
 
     let area = layout(&ya, &legend, 62.0);
-    let mut out = begin(title);
-    clip_def(&mut out, &area);
-    draw_y_axis(&mut out, &area, &ya, y_label);
-    draw_x_axis(&mut out, &area, &xa, x_label);
-
-    out.push_str(r#"<g clip-path="url(#plot-area)">"#);
+    let mut out = xy_canvas(title, &area, (&xa, &ya), (x_label, y_label));
     // Step line through the front, sorted by x.
     let mut front: Vec<&ParetoPoint> = pts.iter().copied().filter(|p| p.on_front).collect();
     front.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
@@ -730,10 +767,7 @@ pub fn pareto_svg_with(
             );
         }
     }
-    out.push_str("</g>");
-    draw_frame(&mut out, &area);
-    draw_legend(&mut out, area.r + 12.0, area.t, &legend);
-    finish(out)
+    finish_xy(out, &area, &legend)
 }
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -825,9 +859,7 @@ pub fn boxplot_svg_keyed(title: &str, y_label: &str, groups: &[BoxGroup], key_na
     // With many groups only some labels fit even rotated.
     let every = if rotate { ((14.0 / slot).ceil() as usize).max(1) } else { 1 };
 
-    let mut out = begin(title);
-    clip_def(&mut out, &area);
-    draw_y_axis(&mut out, &area, &ya, y_label);
+    let mut out = canvas(title, &area, &ya, y_label);
     let bw = (slot * 0.6).clamp(1.0, 60.0);
     for (i, (g, s)) in groups.iter().zip(&stats).enumerate() {
         let cx = area.l + slot * (i as f64 + 0.5);
@@ -911,9 +943,7 @@ pub fn boxplot_svg_keyed(title: &str, y_label: &str, groups: &[BoxGroup], key_na
             }
         }
     }
-    draw_frame(&mut out, &area);
-    draw_legend(&mut out, area.r + 12.0, area.t, &legend);
-    finish(out)
+    finish_plot(out, &area, &legend)
 }
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -985,21 +1015,16 @@ pub fn fit_svg(
     }
 
     let area = layout(&ya, &legend, 62.0);
-    let mut out = begin(title);
-    clip_def(&mut out, &area);
-    draw_y_axis(&mut out, &area, &ya, y_label);
-    draw_x_axis(&mut out, &area, &xa, x_label);
-    out.push_str(r#"<g clip-path="url(#plot-area)">"#);
+    let mut out = xy_canvas(title, &area, (&xa, &ya), (x_label, y_label));
     if band_rows.len() >= 2 {
-        let mut d = String::new();
-        for (i, (x, _, hi)) in band_rows.iter().enumerate() {
-            let _ = write!(d, "{}{:.1},{:.1} ", if i == 0 { "M" } else { "L" }, area.px(&xa, *x), area.py(&ya, *hi));
-        }
-        for (x, lo, _) in band_rows.iter().rev() {
-            let _ = write!(d, "L{:.1},{:.1} ", area.px(&xa, *x), area.py(&ya, *lo));
-        }
-        d.push('Z');
-        let _ = write!(out, r#"<path class="band" d="{d}" fill="{}" fill-opacity="0.2" stroke="none"/>"#, PALETTE[3]);
+        let band = Series {
+            label: String::new(),
+            xs: band_rows.iter().map(|b| b.0).collect(),
+            mean: Vec::new(),
+            lo: band_rows.iter().map(|b| b.1).collect(),
+            hi: band_rows.iter().map(|b| b.2).collect(),
+        };
+        draw_band(&mut out, &area, (&xa, &ya), &band, PALETTE[3]);
     } else if let Some((x, lo, hi)) = band_rows.first() {
         let px = area.px(&xa, *x);
         let _ = write!(
@@ -1049,10 +1074,7 @@ pub fn fit_svg(
             );
         }
     }
-    out.push_str("</g>");
-    draw_frame(&mut out, &area);
-    draw_legend(&mut out, area.r + 12.0, area.t, &legend);
-    finish(out)
+    finish_xy(out, &area, &legend)
 }
 
 // ---------------------------------------------------------------------------------------------------------------
@@ -1062,22 +1084,7 @@ pub fn fit_svg(
 /// Lines (mean) with shaded bands (lo..hi), one colour per series, with a legend. Non-finite values break the line
 /// and the band; a lone finite point is drawn as a dot.
 pub fn curve_svg(title: &str, x_label: &str, y_label: &str, series: &[Series]) -> String {
-    let get = |v: &Vec<f64>, i: usize| v.get(i).copied().unwrap_or(f64::NAN);
-    let mut xs_all = Vec::new();
-    let mut ys_all = Vec::new();
-    for s in series {
-        for (i, &x) in s.xs.iter().enumerate() {
-            if !x.is_finite() {
-                continue;
-            }
-            let (m, lo, hi) = (get(&s.mean, i), get(&s.lo, i), get(&s.hi, i));
-            if m.is_finite() || (lo.is_finite() && hi.is_finite()) {
-                xs_all.push(x);
-                ys_all.extend([m, lo, hi].into_iter().filter(|v| v.is_finite()));
-            }
-        }
-    }
-    let (Some(xa), Some(ya)) = (Axis::from_values(xs_all), Axis::from_values(ys_all)) else {
+    let Some((xa, ya)) = series_axes(series) else {
         return no_data(title);
     };
     let legend: Vec<Entry> = series
@@ -1086,83 +1093,155 @@ pub fn curve_svg(title: &str, x_label: &str, y_label: &str, series: &[Series]) -
         .map(|(k, s)| Entry { label: s.label.clone(), swatch: Swatch::LineBand(palette_colour(k)) })
         .collect();
     let area = layout(&ya, &legend, 62.0);
-    let mut out = begin(title);
-    clip_def(&mut out, &area);
-    draw_y_axis(&mut out, &area, &ya, y_label);
-    draw_x_axis(&mut out, &area, &xa, x_label);
-    out.push_str(r#"<g clip-path="url(#plot-area)">"#);
+    let mut out = xy_canvas(title, &area, (&xa, &ya), (x_label, y_label));
     // Bands first, under every line.
     for (k, s) in series.iter().enumerate() {
-        let colour = palette_colour(k);
-        let mut run: Vec<(f64, f64, f64)> = Vec::new();
-        let flush = |run: &mut Vec<(f64, f64, f64)>, out: &mut String| {
-            if run.len() >= 2 {
-                let mut d = String::new();
-                for (i, (x, _, hi)) in run.iter().enumerate() {
-                    let _ = write!(
-                        d,
-                        "{}{:.1},{:.1} ",
-                        if i == 0 { "M" } else { "L" },
-                        area.px(&xa, *x),
-                        area.py(&ya, *hi)
-                    );
-                }
-                for (x, lo, _) in run.iter().rev() {
-                    let _ = write!(d, "L{:.1},{:.1} ", area.px(&xa, *x), area.py(&ya, *lo));
-                }
-                d.push('Z');
-                let _ = write!(out, r#"<path class="band" d="{d}" fill="{colour}" fill-opacity="0.2" stroke="none"/>"#);
-            }
-            run.clear();
-        };
-        for (i, &x) in s.xs.iter().enumerate() {
-            let (lo, hi) = (get(&s.lo, i), get(&s.hi, i));
-            if x.is_finite() && lo.is_finite() && hi.is_finite() {
-                run.push((x, lo, hi));
-            } else {
-                flush(&mut run, &mut out);
-            }
-        }
-        flush(&mut run, &mut out);
+        draw_band(&mut out, &area, (&xa, &ya), s, palette_colour(k));
     }
     for (k, s) in series.iter().enumerate() {
-        let colour = palette_colour(k);
-        let mut d = String::new();
-        let mut run_len = 0usize;
-        let mut last = (0.0, 0.0);
-        let mut dots = Vec::new();
+        draw_line(
+            &mut out,
+            &area,
+            (&xa, &ya),
+            s,
+            LineStyle { class: "series", colour: palette_colour(k), faint: false },
+        );
+    }
+    finish_xy(out, &area, &legend)
+}
+
+/// Repeated runs of one quantity (e.g. training seeds): each run's curve faint (one legend entry, `runs_label`),
+/// and their summary (a mean) bold with its band. `runs` use `mean` only; `summary.lo`/`hi` may be empty (no
+/// band, e.g. a single run), and `band_label` names the band in the legend. Runs have `class="series run"`, the summary `class="series
+/// summary"`, the band `class="band"`.
+pub fn runs_svg(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    runs: &[Series],
+    runs_label: &str,
+    summary: &Series,
+    band_label: Option<&str>,
+) -> String {
+    let Some((xa, ya)) = series_axes(runs.iter().chain([summary])) else {
+        return no_data(title);
+    };
+    let colour = PALETTE[0];
+    let has_band = summary.lo.iter().zip(&summary.hi).any(|(lo, hi)| lo.is_finite() && hi.is_finite());
+    let mut legend = Vec::new();
+    if !runs.is_empty() {
+        legend.push(Entry { label: runs_label.to_string(), swatch: Swatch::FaintLine(colour) });
+    }
+    legend.push(Entry { label: summary.label.clone(), swatch: Swatch::Line { colour, dash: None } });
+    if let (true, Some(label)) = (has_band, band_label) {
+        legend.push(Entry { label: label.to_string(), swatch: Swatch::Band(colour) });
+    }
+    let area = layout(&ya, &legend, 62.0);
+    let mut out = xy_canvas(title, &area, (&xa, &ya), (x_label, y_label));
+    draw_band(&mut out, &area, (&xa, &ya), summary, colour);
+    for run in runs {
+        draw_line(&mut out, &area, (&xa, &ya), run, LineStyle { class: "series run", colour, faint: true });
+    }
+    draw_line(&mut out, &area, (&xa, &ya), summary, LineStyle { class: "series summary", colour, faint: false });
+    finish_xy(out, &area, &legend)
+}
+
+/// Value of `v` at `i`, NaN past its end (so a short `lo`/`hi` just means "no band there").
+fn at(v: &[f64], i: usize) -> f64 {
+    v.get(i).copied().unwrap_or(f64::NAN)
+}
+
+/// Axes covering every drawable point of `series` (finite x with a finite line value or a finite band).
+fn series_axes<'a>(series: impl IntoIterator<Item = &'a Series>) -> Option<(Axis, Axis)> {
+    let mut xs_all = Vec::new();
+    let mut ys_all = Vec::new();
+    for s in series {
         for (i, &x) in s.xs.iter().enumerate() {
-            let m = get(&s.mean, i);
-            if x.is_finite() && m.is_finite() {
-                let (px, py) = (area.px(&xa, x), area.py(&ya, m));
-                let _ = write!(d, "{}{px:.1},{py:.1} ", if run_len == 0 { "M" } else { "L" });
-                run_len += 1;
-                last = (px, py);
-            } else {
-                if run_len == 1 {
-                    dots.push(last);
-                }
-                run_len = 0;
+            if !x.is_finite() {
+                continue;
+            }
+            let (m, lo, hi) = (at(&s.mean, i), at(&s.lo, i), at(&s.hi, i));
+            if m.is_finite() || (lo.is_finite() && hi.is_finite()) {
+                xs_all.push(x);
+                ys_all.extend([m, lo, hi].into_iter().filter(|v| v.is_finite()));
             }
         }
-        if run_len == 1 {
-            dots.push(last);
+    }
+    Some((Axis::from_values(xs_all)?, Axis::from_values(ys_all)?))
+}
+
+/// The shaded `lo..hi` band of `s`, one closed path per run of finite points.
+fn draw_band(out: &mut String, area: &Area, (xa, ya): (&Axis, &Axis), s: &Series, colour: &str) {
+    let mut run: Vec<(f64, f64, f64)> = Vec::new();
+    let flush = |run: &mut Vec<(f64, f64, f64)>, out: &mut String| {
+        if run.len() >= 2 {
+            let mut d = String::new();
+            for (i, (x, _, hi)) in run.iter().enumerate() {
+                let _ = write!(d, "{}{:.1},{:.1} ", if i == 0 { "M" } else { "L" }, area.px(xa, *x), area.py(ya, *hi));
+            }
+            for (x, lo, _) in run.iter().rev() {
+                let _ = write!(d, "L{:.1},{:.1} ", area.px(xa, *x), area.py(ya, *lo));
+            }
+            d.push('Z');
+            let _ = write!(out, r#"<path class="band" d="{d}" fill="{colour}" fill-opacity="0.2" stroke="none"/>"#);
         }
-        let _ = write!(
-            out,
-            r#"<g class="series" data-label="{}"><path class="line" d="{}" fill="none" stroke="{colour}" stroke-width="2" stroke-linejoin="round"/>"#,
-            esc(&s.label),
-            d.trim_end()
-        );
-        for (px, py) in dots {
-            let _ = write!(out, r#"<circle cx="{px:.1}" cy="{py:.1}" r="3" fill="{colour}"/>"#);
+        run.clear();
+    };
+    for (i, &x) in s.xs.iter().enumerate() {
+        let (lo, hi) = (at(&s.lo, i), at(&s.hi, i));
+        if x.is_finite() && lo.is_finite() && hi.is_finite() {
+            run.push((x, lo, hi));
+        } else {
+            flush(&mut run, out);
         }
-        out.push_str("</g>");
+    }
+    flush(&mut run, out);
+}
+
+/// How [`draw_line`] draws a series.
+struct LineStyle<'a> {
+    /// Classes of the series' group.
+    class: &'a str,
+    colour: &'a str,
+    /// Thin and translucent (individual runs under their mean).
+    faint: bool,
+}
+
+/// The line of `s.mean` as one `<g>` (named by `data-label`); non-finite values break it, lone points are dots.
+fn draw_line(out: &mut String, area: &Area, (xa, ya): (&Axis, &Axis), s: &Series, style: LineStyle) {
+    let mut d = String::new();
+    let mut run_len = 0usize;
+    let mut last = (0.0, 0.0);
+    let mut dots = Vec::new();
+    for (i, &x) in s.xs.iter().enumerate() {
+        let m = at(&s.mean, i);
+        if x.is_finite() && m.is_finite() {
+            let (px, py) = (area.px(xa, x), area.py(ya, m));
+            let _ = write!(d, "{}{px:.1},{py:.1} ", if run_len == 0 { "M" } else { "L" });
+            run_len += 1;
+            last = (px, py);
+        } else {
+            if run_len == 1 {
+                dots.push(last);
+            }
+            run_len = 0;
+        }
+    }
+    if run_len == 1 {
+        dots.push(last);
+    }
+    let (colour, class) = (style.colour, style.class);
+    let (width, opacity, r) = if style.faint { (1.2, 0.35, 2.0) } else { (2.0, 1.0, 3.0) };
+    let _ = write!(
+        out,
+        r#"<g class="{class}" data-label="{}" opacity="{opacity}"><path class="line" d="{}" fill="none" stroke="{colour}" stroke-width="{width}" stroke-linejoin="round"/>"#,
+        esc(&s.label),
+        d.trim_end()
+    );
+    for (px, py) in dots {
+        let _ = write!(out, r#"<circle cx="{px:.1}" cy="{py:.1}" r="{r}" fill="{colour}"/>"#);
     }
     out.push_str("</g>");
-    draw_frame(&mut out, &area);
-    draw_legend(&mut out, area.r + 12.0, area.t, &legend);
-    finish(out)
 }
 
 #[cfg(test)]

@@ -805,24 +805,17 @@ fn routes_xml(spec: &ScenarioSpec, vehicles: &[PlannedVehicle], provenance: &str
                 );
             }
         }
-        Demand::Poisson(p) => {
-            let speed = p.depart_speed.attribute();
+        Demand::Poisson(_) | Demand::Episode(_) => {
+            // The two listed forms differ only in how a vehicle enters: at the configured speed, or standing at
+            // the start of its lane (the reference's episodes).
+            let entry = match &spec.demand {
+                Demand::Poisson(p) => format!("departSpeed=\"{}\"", p.depart_speed.attribute()),
+                _ => "departPos=\"0\" departSpeed=\"0\"".to_string(),
+            };
             for v in vehicles {
                 let _ = writeln!(
                     w,
-                    "    <vehicle id=\"{}\" type=\"{}\" route=\"r{}\" depart=\"{}\" departSpeed=\"{speed}\"/>",
-                    v.id,
-                    v.powertrain.type_id(),
-                    v.path,
-                    step_time(v.depart_step)
-                );
-            }
-        }
-        Demand::Episode(_) => {
-            for v in vehicles {
-                let _ = writeln!(
-                    w,
-                    "    <vehicle id=\"{}\" type=\"{}\" route=\"r{}\" depart=\"{}\" departPos=\"0\" departSpeed=\"0\"/>",
+                    "    <vehicle id=\"{}\" type=\"{}\" route=\"r{}\" depart=\"{}\" {entry}/>",
                     v.id,
                     v.powertrain.type_id(),
                     v.path,

@@ -1,6 +1,10 @@
 //! `check` on the committed evaluation report (`sim-harness/figures/report.json`).
 
+mod common;
+
 use std::path::Path;
+
+use common::harness;
 
 use sim_harness::check::{Expectations, MetricsFile, check, load};
 
@@ -25,7 +29,12 @@ fn regressions_against_metrics_json_fail() {
     let (report, _) = committed();
     let hv = report.fronts.paper.hypervolume;
     let strict = MetricsFile {
-        paper: Some(Expectations { min_hypervolume: Some(hv + 1.0), max_collisions: Some(0), min_front_size: Some(1) }),
+        paper: Some(Expectations {
+            min_hypervolume: Some(hv + 1.0),
+            max_collisions: Some(0),
+            min_front_size: Some(1),
+            measured_on: None,
+        }),
         reference: None,
     };
     let claims = check(&report, Some(&strict));
@@ -37,6 +46,7 @@ fn regressions_against_metrics_json_fail() {
             min_hypervolume: Some(hv - 1.0),
             max_collisions: Some(1000),
             min_front_size: Some(1),
+            measured_on: None,
         }),
         reference: None,
     };
@@ -54,4 +64,85 @@ fn bad_files_give_clear_errors() {
     let e = load(&dir.join("missing.json"), &dir.join("none.json")).err().unwrap();
     assert!(e.contains("missing.json"), "{e}");
     let _ = std::fs::remove_dir_all(dir);
+}
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("rsu-check-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn expectations_from_a_report_keep_their_margins() {
+    let (report, _) = committed();
+    let e = Expectations::from_report(&report);
+    let hv = report.fronts.paper.hypervolume;
+    let min = e.min_hypervolume.unwrap();
+    assert!(min <= 0.95 * hv && min > 0.95 * hv - 1e-3, "{min} vs {hv}");
+    let collisions: usize = report.records.iter().map(|r| r.collisions).sum();
+    assert_eq!(e.max_collisions, Some(collisions + 2));
+    assert_eq!(e.min_front_size, Some(report.fronts.paper.indices.len() - 1));
+    assert!(
+        check(&report, Some(&MetricsFile { paper: Some(e), reference: None }))
+            .iter()
+            .all(|c| c.holds || !c.regression_guard)
+    );
+}
+
+#[test]
+fn write_metrics_merges_with_the_other_scenario_and_refuses_garbage() {
+    let (report, _) = committed();
+    let d = temp_dir("merge");
+    let path = d.join("metrics.json");
+    let reference = Expectations { min_hypervolume: Some(13.0), max_collisions: Some(5), ..Default::default() };
+    let before = MetricsFile { paper: None, reference: Some(reference.clone()) };
+    std::fs::write(&path, serde_json::to_string(&before).unwrap()).unwrap();
+    let written = sim_harness::check::write_metrics(&path, &report).unwrap();
+    assert_eq!(written.reference, Some(reference));
+    assert_eq!(written.paper, Some(Expectations::from_report(&report)));
+    let (_, read_back) = load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("figures/report.json"), &path).unwrap();
+    assert_eq!(read_back, Some(written));
+    assert!(!d.read_dir().unwrap().any(|e| e.unwrap().file_name().to_string_lossy().contains(".tmp")));
+
+    std::fs::write(&path, "{\"paper\": 3}").unwrap();
+    let e = sim_harness::check::write_metrics(&path, &report).unwrap_err();
+    assert!(e.contains("not a metrics file") && e.contains("metrics.json"), "{e}");
+    assert_eq!(std::fs::read_to_string(&path).unwrap(), "{\"paper\": 3}", "a bad file is left as it was");
+    let _ = std::fs::remove_dir_all(d);
+}
+
+/// The committed `onnx/metrics.json` holds for the committed report: exit 0, with every guard named.
+#[test]
+fn committed_report_passes_the_committed_metrics() {
+    let (code, text) = harness(&["check", "--report", "sim-harness/figures/report.json"]);
+    assert_eq!(code, 0, "{text}");
+    assert_eq!(text.matches("[regression guard]").count(), 3, "{text}");
+    assert!(text.lines().filter(|l| l.contains("[regression guard]")).all(|l| l.starts_with("holds")), "{text}");
+    assert!(!text.contains("no onnx/metrics.json"), "{text}");
+}
+
+/// A report worse than the expectations written from the committed one exits non-zero and names the guards.
+#[test]
+fn worse_report_than_expectations_fails() {
+    let d = temp_dir("worse");
+    let metrics = d.join("metrics.json");
+    let committed = concat!(env!("CARGO_MANIFEST_DIR"), "/figures/report.json");
+    let (code, text) = harness(&["check", "--report", committed, "--write-metrics", metrics.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("wrote") && metrics.exists(), "{text}");
+
+    let mut report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(committed).unwrap()).unwrap();
+    let hv = report["fronts"]["paper"]["hypervolume"].as_f64().unwrap();
+    report["fronts"]["paper"]["hypervolume"] = serde_json::json!(hv * 0.9);
+    let collisions = report["records"][0]["collisions"].as_u64().unwrap();
+    report["records"][0]["collisions"] = serde_json::json!(collisions + 3);
+    let worse = d.join("worse.json");
+    std::fs::write(&worse, serde_json::to_string(&report).unwrap()).unwrap();
+    let (code, text) = harness(&["check", "--report", worse.to_str().unwrap(), "--metrics", metrics.to_str().unwrap()]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("FAILS  hypervolume ≥ metrics.json"), "{text}");
+    assert!(text.contains("FAILS  collisions ≤ metrics.json"), "{text}");
+    assert!(text.contains("2 regression(s)"), "{text}");
+    let _ = std::fs::remove_dir_all(d);
 }

@@ -1,18 +1,9 @@
 //! The command line: bad arguments and bad model files give a clear error and a non-zero exit, never a
 //! panic or a hang.
 
-use std::process::Command;
+mod common;
 
-fn harness(args: &[&str]) -> (i32, String) {
-    // From the repository root, as the README runs it (default paths are relative to it).
-    let output = Command::new(env!("CARGO_BIN_EXE_sim-harness"))
-        .args(args)
-        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-        .output()
-        .expect("binary runs");
-    let text = String::from_utf8_lossy(&output.stderr).into_owned() + &String::from_utf8_lossy(&output.stdout);
-    (output.status.code().unwrap_or(-1), text)
-}
+use common::harness;
 
 fn temp(name: &str, bytes: &[u8]) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("rsu-cli-{}", std::process::id()));
@@ -63,4 +54,25 @@ fn scene_files_are_validated() {
     let (code, text) = harness(&["infer", "--scene", bad.to_str().unwrap()]);
     assert_eq!(code, 1);
     assert!(text.contains("not a scene"), "{text}");
+}
+
+/// `--gui` needs a display only once SUMO starts, so its argument handling is checked up to that point: the
+/// note that GUI sweeps run one job at a time, and the same errors as without it.
+#[test]
+fn eval_gui_runs_sequentially_and_validates_first() {
+    let (code, text) = harness(&["eval", "--gui", "--jobs", "3", "--model", "/nonexistent/model.onnx"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("one at a time") && text.contains("--jobs 3 ignored"), "{text}");
+    assert!(text.contains("/nonexistent/model.onnx") && !text.contains("panicked"), "{text}");
+    let (code, text) = harness(&["eval", "--gui", "--omegas", "0"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("at least one ω") && !text.contains("--jobs"), "{text}");
+    let (code, text) = harness(&["eval", "--gui", "--backend", "tract", "--duration=-1"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("duration must be"), "{text}");
+    let (code, text) = harness(&["eval", "--help"]);
+    assert_eq!(code, 0, "{text}");
+    for flag in ["--gui", "--seed", "--backend", "--shield", "--model", "--scenario", "--duration", "--jobs"] {
+        assert!(text.contains(flag), "eval --help lacks {flag}: {text}");
+    }
 }

@@ -27,6 +27,7 @@ fn tiny_config(out_dir: &Path) -> EvalConfig {
         jobs: 2,
         out_dir: out_dir.to_path_buf(),
         keep: false,
+        gui: false,
     }
 }
 

@@ -1,0 +1,274 @@
+"""The compact typed graph of one observation, as `sim-harness serve` sends it (sim-harness/PROTOCOL.md).
+
+This is the unit the learner stores and batches: node features per slot and an edge list with relation ids and
+edge features. The harness builds it (`rsu_runtime::graph`); nothing here derives edges or features, it only
+carries and checks them. The dense tensor contract of `onnx/README.md` follows from it (`to_dense`).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from model_export import contract
+
+EDGE_DTYPE = np.dtype([("src", "u1"), ("dst", "u1"), ("rel", "u1"), ("feat", "<f4", (contract.EDGE_FEATURES,))])
+"""One edge on the wire: source slot, target slot, relation id, `[1/d, χ/π]` (11 bytes, no padding)."""
+
+
+@dataclass(frozen=True)
+class CompactGraph:
+    """One observation: `nodes[n, 4]` (`[s, v, ã, k]` per slot), `edges[m]` of `EDGE_DTYPE`, and ω.
+
+    Edge `e` runs from slot `edges["src"][e]` to slot `edges["dst"][e]` with relation `edges["rel"][e]`.
+    """
+
+    nodes: np.ndarray
+    edges: np.ndarray
+    omega: float
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.edges.shape[0])
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first thing wrong (a harness bug or a corrupt buffer, never silent)."""
+        if self.nodes.dtype != np.float32 or self.nodes.ndim != 2 or self.nodes.shape[1] != contract.NODE_FEATURES:
+            raise ValueError(f"nodes: expected float32 [n, {contract.NODE_FEATURES}], got {self.nodes.dtype} "
+                             f"{list(self.nodes.shape)}")
+        if self.num_nodes > contract.N_MAX:
+            raise ValueError(f"nodes: {self.num_nodes} vehicles, more than N_MAX = {contract.N_MAX}")
+        if self.edges.dtype != EDGE_DTYPE or self.edges.ndim != 1:
+            raise ValueError(f"edges: expected a 1-d array of EDGE_DTYPE, got {self.edges.dtype} "
+                             f"{list(self.edges.shape)}")
+        if not np.isfinite(self.nodes).all():
+            raise ValueError("nodes: non-finite feature")
+        if not np.isfinite(self.edges["feat"]).all():
+            raise ValueError("edges: non-finite feature")
+        for field in ("src", "dst"):
+            if self.num_edges and int(self.edges[field].max()) >= self.num_nodes:
+                raise ValueError(f"edges: {field} slot {int(self.edges[field].max())} out of {self.num_nodes}")
+        if self.num_edges and int(self.edges["rel"].max()) >= contract.RELATIONS:
+            raise ValueError(f"edges: relation {int(self.edges['rel'].max())} out of {contract.RELATIONS}")
+        if bool((self.edges["src"] == self.edges["dst"]).any()):
+            raise ValueError("edges: self-loop")
+        if not 0.0 <= self.omega <= 1.0:
+            raise ValueError(f"omega: {self.omega} outside [0, 1]")
+
+    def to_dense(self) -> dict[str, np.ndarray]:
+        """The contract's five batch-1 input tensors (what `rsu_runtime::tensor::DenseInputs::fill` writes)."""
+        n_max = contract.N_MAX
+        node_features = np.zeros((1, n_max, contract.NODE_FEATURES), np.float32)
+        node_features[0, : self.num_nodes] = self.nodes
+        node_mask = np.zeros((1, n_max), np.float32)
+        node_mask[0, : self.num_nodes] = 1.0
+        adjacency = np.zeros((1, contract.RELATIONS, n_max, n_max), np.float32)
+        edge_features = np.zeros((1, n_max, n_max, contract.EDGE_FEATURES), np.float32)
+        src = self.edges["src"].astype(np.int64)
+        dst = self.edges["dst"].astype(np.int64)
+        adjacency[0, self.edges["rel"].astype(np.int64), dst, src] = 1.0
+        edge_features[0, dst, src] = self.edges["feat"]
+        omega = np.array([[self.omega]], np.float32)
+        return {"node_features": node_features, "node_mask": node_mask, "adjacency": adjacency,
+                "edge_features": edge_features, "omega": omega}
+
+
+# --- Packed batches for training -------------------------------------------------------------------------------
+#
+# A training step runs the networks on 256 variable-size graphs at once. Padding them to N_MAX would multiply the
+# work by up to (N_MAX / n)², so the batch is packed instead: the graphs' nodes and edges concatenated, with every
+# gather / scatter of the message passing expressed as a sparse matrix built once per batch here. Sparse CSR
+# products (with the transpose precomputed for the backward pass) measured 3–8× faster on 2 CPU cores than
+# index_select + index_add_, whose CPU kernels loop over the index one row at a time.
+
+
+class _SparseProduct(torch.autograd.Function):
+    """y = A x with dx = Aᵀ g, Aᵀ given explicitly (torch would otherwise transpose A on every backward)."""
+
+    @staticmethod
+    def forward(ctx: Any, matrix: torch.Tensor, transpose: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        ctx.transpose = transpose
+        return torch.sparse.mm(matrix, x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[None, None, torch.Tensor]:
+        return None, None, torch.sparse.mm(ctx.transpose, grad)
+
+
+@dataclass(frozen=True)
+class SparseMap:
+    """A fixed linear map between index spaces (gather, scatter-add or mean) as a CSR matrix and its transpose."""
+
+    matrix: torch.Tensor  # [rows, cols], sparse CSR, column indices sorted within each row
+    transpose: torch.Tensor  # [cols, rows], sparse CSR
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        rows, cols = self.matrix.shape
+        return int(rows), int(cols)
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        """x [cols, K] -> [rows, K], differentiable in x."""
+        if x.shape[0] != self.shape[1]:
+            raise ValueError(f"SparseMap {list(self.shape)} applied to {list(x.shape)}")
+        return _SparseProduct.apply(self.matrix, self.transpose, x)
+
+
+def _csr(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape: tuple[int, int]) -> torch.Tensor:
+    """CSR matrix from entries already sorted by (row, col); duplicates are not allowed (the caller's order)."""
+    crow = np.zeros(shape[0] + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=shape[0]), out=crow[1:])
+    with warnings.catch_warnings():
+        # torch calls CSR support "beta"; the few operations used here are covered by test_packed.
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
+        # The invariants hold by construction (test_packed checks them); checking them would cost every step.
+        return torch.sparse_csr_tensor(torch.from_numpy(crow), torch.from_numpy(cols),
+                                       torch.from_numpy(values), shape, check_invariants=False)
+
+
+def _sparse_map(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape: tuple[int, int],
+                transpose_order: np.ndarray) -> SparseMap:
+    """Entries sorted by (row, col), and the permutation that sorts them by (col, row) for the transpose."""
+    return SparseMap(
+        _csr(rows, cols, values, shape),
+        _csr(cols[transpose_order], rows[transpose_order], values[transpose_order], (shape[1], shape[0])),
+    )
+
+
+@dataclass(frozen=True)
+class PackedBatch:
+    """Graphs concatenated without padding: V nodes, E edges, P non-empty (target, relation) pairs, G graphs.
+
+    Node v belongs to graph `graph_index[v]` (graphs' nodes are contiguous and in batch order). Edges are stored
+    ordered by (pair, source), the order the sparse operators need; `edge_*` use global node indices.
+    """
+
+    nodes: torch.Tensor  # [V, 4] f32
+    graph_index: torch.Tensor  # [V] int64, non-decreasing
+    num_graphs: int
+    edge_src: torch.Tensor  # [E] int64
+    edge_dst: torch.Tensor  # [E] int64
+    edge_rel: torch.Tensor  # [E] int64
+    edge_feat: torch.Tensor  # [E, 2] f32
+    omega: torch.Tensor  # [G, 1] f32
+    edge_pair: torch.Tensor  # [E] int64: the pair edge e feeds
+    pair_target: torch.Tensor  # [P] int64, pairs ordered by (relation, target)
+    pair_relation: torch.Tensor  # [P] int64, non-decreasing
+    pair_inv_degree: torch.Tensor  # [P, 1] f32: 1 / (edges of the pair's relation into its target)
+    relation_offsets: tuple[int, ...]  # R + 1 entries: relation r's pairs are rows [offsets[r], offsets[r+1])
+    source_mean: SparseMap  # [P, V]: per pair, the mean over its edges of the source node's row
+    edge_mean: SparseMap  # [P, E]: per pair, the mean over its edges' rows
+    pair_to_target: SparseMap  # [V, P]: sum of the pair rows onto their target node
+    graph_mean: SparseMap  # [G, V]: mean over a graph's nodes (0 for a graph without nodes)
+    graph_broadcast: SparseMap  # [V, G]: each node gets its graph's row
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.edge_src.shape[0])
+
+    @property
+    def num_pairs(self) -> int:
+        return int(self.pair_target.shape[0])
+
+
+_NO_NODES = np.zeros((0, contract.NODE_FEATURES), np.float32)
+_NO_EDGES = np.zeros(0, EDGE_DTYPE)
+
+
+def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
+    """Concatenate graphs (already validated: `CompactGraph.validate`) into one PackedBatch.
+
+    Runs once per training step and per batch, so it is pure numpy over the concatenated arrays; the only
+    per-graph Python work is collecting the arrays. Graphs with no nodes are allowed.
+    """
+    num_graphs = len(graphs)
+    relations = contract.RELATIONS
+    node_counts = np.fromiter((g.nodes.shape[0] for g in graphs), np.int64, num_graphs)
+    edge_counts = np.fromiter((g.edges.shape[0] for g in graphs), np.int64, num_graphs)
+    # The empty leading arrays make a batch of no graphs (or no edges) work without a special case.
+    nodes = np.concatenate([_NO_NODES, *(g.nodes for g in graphs)])
+    edges = np.concatenate([_NO_EDGES, *(g.edges for g in graphs)])
+    num_nodes, num_edges = nodes.shape[0], edges.shape[0]
+    node_offsets = np.zeros(num_graphs + 1, np.int64)
+    np.cumsum(node_counts, out=node_offsets[1:])
+    graph_index = np.repeat(np.arange(num_graphs, dtype=np.int64), node_counts)
+
+    edge_base = np.repeat(node_offsets[:-1], edge_counts)
+    src = edges["src"].astype(np.int64) + edge_base
+    dst = edges["dst"].astype(np.int64) + edge_base
+    rel = edges["rel"].astype(np.int64)
+
+    # Non-empty (relation, target) pairs by counting over all R·V keys: linear time, and the keys come out sorted
+    # by relation, then target, which puts each relation's pairs in one contiguous block.
+    key = rel * num_nodes + dst
+    key_counts = np.bincount(key, minlength=relations * num_nodes)
+    present = key_counts > 0
+    pair_keys = np.flatnonzero(present)
+    pair_of_key = np.cumsum(present) - 1
+    degree = key_counts[pair_keys]
+    pair_target = pair_keys % max(num_nodes, 1)
+    pair_relation = pair_keys // max(num_nodes, 1)
+    num_pairs = pair_keys.shape[0]
+    relation_offsets = np.zeros(relations + 1, np.int64)
+    np.cumsum(np.bincount(pair_relation, minlength=relations), out=relation_offsets[1:])
+    inv_degree = (1.0 / degree).astype(np.float32)
+
+    # CSR needs sorted column indices within a row (the product was over 10× slower without), hence (pair, source).
+    edge_pair = pair_of_key[key]
+    order = np.argsort(edge_pair * max(num_nodes, 1) + src, kind="stable")
+    src, dst, rel, edge_pair = src[order], dst[order], rel[order], edge_pair[order]
+    edge_feat = np.ascontiguousarray(edges["feat"][order])
+    edge_weight = inv_degree[edge_pair]
+    edge_ids = np.arange(num_edges, dtype=np.int64)
+    pair_ids = np.arange(num_pairs, dtype=np.int64)
+    node_ids = np.arange(num_nodes, dtype=np.int64)
+
+    source_mean = _sparse_map(edge_pair, src, edge_weight, (num_pairs, num_nodes),
+                              np.argsort(src * max(num_pairs, 1) + edge_pair, kind="stable"))
+    edge_mean = _sparse_map(edge_pair, edge_ids, edge_weight, (num_pairs, num_edges), edge_ids)
+    by_target = np.argsort(pair_target, kind="stable")
+    pair_to_target = SparseMap(
+        _csr(pair_target[by_target], pair_ids[by_target], np.ones(num_pairs, np.float32), (num_nodes, num_pairs)),
+        _csr(pair_ids, pair_target, np.ones(num_pairs, np.float32), (num_pairs, num_nodes)),
+    )
+    inv_count = (1.0 / np.maximum(node_counts, 1)).astype(np.float32)
+    ones = np.ones(num_nodes, np.float32)
+    graph_mean = SparseMap(_csr(graph_index, node_ids, inv_count[graph_index], (num_graphs, num_nodes)),
+                           _csr(node_ids, graph_index, inv_count[graph_index], (num_nodes, num_graphs)))
+    graph_broadcast = SparseMap(_csr(node_ids, graph_index, ones, (num_nodes, num_graphs)),
+                                _csr(graph_index, node_ids, ones, (num_graphs, num_nodes)))
+
+    omega = np.fromiter((g.omega for g in graphs), np.float32, num_graphs).reshape(num_graphs, 1)
+    return PackedBatch(
+        nodes=torch.from_numpy(nodes),
+        graph_index=torch.from_numpy(graph_index),
+        num_graphs=num_graphs,
+        edge_src=torch.from_numpy(src),
+        edge_dst=torch.from_numpy(dst),
+        edge_rel=torch.from_numpy(rel),
+        edge_feat=torch.from_numpy(edge_feat),
+        omega=torch.from_numpy(omega),
+        edge_pair=torch.from_numpy(edge_pair),
+        pair_target=torch.from_numpy(pair_target),
+        pair_relation=torch.from_numpy(pair_relation),
+        pair_inv_degree=torch.from_numpy(inv_degree.reshape(num_pairs, 1)),
+        relation_offsets=tuple(int(o) for o in relation_offsets),
+        source_mean=source_mean,
+        edge_mean=edge_mean,
+        pair_to_target=pair_to_target,
+        graph_mean=graph_mean,
+        graph_broadcast=graph_broadcast,
+    )
