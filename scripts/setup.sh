@@ -32,7 +32,7 @@ stamp=.venv/.setup.stamp
 want=$(cat model-export/pyproject.toml <(echo "$SUMO_PIN") | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "== pip: model-export and its pinned dependencies, $SUMO_PIN"
-  .venv/bin/pip install -q --disable-pip-version-check -e 'model-export[test]' "$SUMO_PIN"
+  .venv/bin/pip install -q --disable-pip-version-check -e 'model-export[test,bench]' "$SUMO_PIN"
   echo "$want" > "$stamp"
 fi
 echo "setup done"
