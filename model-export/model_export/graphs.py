@@ -61,6 +61,11 @@ class CompactGraph:
             raise ValueError(f"edges: relation {int(self.edges['rel'].max())} out of {contract.RELATIONS}")
         if bool((self.edges["src"] == self.edges["dst"]).any()):
             raise ValueError("edges: self-loop")
+        # The dense contract holds one edge (one feature pair) per ordered vehicle pair; the packed pass would
+        # count a repeated pair twice, so the two passes could disagree on such a graph.
+        pairs = self.edges["src"].astype(np.int64) * contract.N_MAX + self.edges["dst"]
+        if np.unique(pairs).size != pairs.size:
+            raise ValueError("edges: an ordered vehicle pair has more than one edge")
         if not 0.0 <= self.omega <= 1.0:
             raise ValueError(f"omega: {self.omega} outside [0, 1]")
 

@@ -1,0 +1,253 @@
+"""FIFO replay buffer of graph transitions for TD3 (capacity 10⁶, as in the reference).
+
+A transition is (s, a, r, ω, s', terminal):
+
+- `s`, `s'`: `CompactGraph`s exactly as the harness sent them (node features and an edge list, no dense
+  tensors). Consecutive transitions of an episode share one graph object (s' of step t *is* s of step t+1), so
+  memory holds each observation once; `save` keeps that sharing on disk.
+- `a`: the accelerations of s's vehicles, in slot order (f32[n]).
+- `r`: the reward *vector* (R_eff, R_env, R_saf); it is scalarised at sampling time with the stored ω.
+- `ω`: stored once. The ω that conditioned the action is the ω that scalarises its reward and the ω inside s
+  and s' (`add` checks this). The reference resampled ω every step and scalarised with the new one, which
+  decorrelates reward and ω (reference-implementation.md §18.1); the single stored ω makes that impossible.
+
+Memory: a paper-scenario observation of ~20 vehicles and ~200 edges is ~2.5 kB of arrays (16 B per vehicle,
+11 B per edge) plus ~0.3 kB of object overhead, stored once; 300 000 transitions fit in about 1 GB.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model_export import contract
+from model_export.env import scalarise
+from model_export.graphs import EDGE_DTYPE, CompactGraph, PackedBatch, pack
+
+CAPACITY = 1_000_000
+"""The reference's buffer size."""
+FORMAT_VERSION = 1
+"""Layout of the saved buffer; `load` refuses others."""
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A sampled minibatch of G transitions, ready for a TD3 update.
+
+    `actions[V]` follows the node order of `states` (graph by graph, slot order); `rewards[G]` is
+    ω·R_eff + (1−ω)·R_env + R_saf with each transition's own stored ω; `terminals[G]` is 1.0 where s' ended
+    the episode by termination (not by truncation, which bootstraps).
+    """
+
+    states: PackedBatch
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_states: PackedBatch
+    terminals: torch.Tensor
+    omegas: torch.Tensor
+
+
+def _same_omega(a: float, b: float) -> bool:
+    """ω crosses the wire as f32, so ω values are compared at that precision."""
+    return bool(np.float32(a) == np.float32(b))
+
+
+class ReplayBuffer:
+    """Ring buffer: once full, each new transition overwrites the oldest one."""
+
+    def __init__(self, capacity: int = CAPACITY) -> None:
+        if capacity <= 0:
+            raise ValueError(f"capacity must be positive, got {capacity}")
+        self.capacity = capacity
+        # Graphs are kept as objects (shared between s' and the next s); the fixed-size parts live in arrays.
+        self._states: list[CompactGraph | None] = [None] * capacity
+        self._next_states: list[CompactGraph | None] = [None] * capacity
+        # np.zeros is lazily backed by the OS: untouched rows of a 10⁶-row buffer cost no memory.
+        self._actions = np.zeros((capacity, contract.N_MAX), np.float32)
+        self._rewards = np.zeros((capacity, 3), np.float64)
+        self._omegas = np.zeros(capacity, np.float64)
+        self._terminals = np.zeros(capacity, np.bool_)
+        self._position = 0  # next slot to write
+        self._size = 0
+        self.added = 0  # transitions ever added (a checkpoint cross-check)
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(self, state: CompactGraph, actions: np.ndarray, reward: np.ndarray, omega: float,
+            next_state: CompactGraph, terminal: bool) -> None:
+        """Store one transition; raise ValueError on anything inconsistent (never store a doubtful sample)."""
+        actions = np.asarray(actions, np.float32)
+        reward = np.asarray(reward, np.float64)
+        if state.num_nodes == 0:
+            # No vehicle, no decision: Q(s, ·) of an empty graph is 0 by definition, nothing to learn.
+            raise ValueError("state has no vehicles; transitions without a decision are not stored")
+        if actions.shape != (state.num_nodes,) or not np.isfinite(actions).all():
+            raise ValueError(f"actions: expected {state.num_nodes} finite values, got shape {list(actions.shape)}")
+        if reward.shape != (3,) or not np.isfinite(reward).all():
+            raise ValueError(f"reward: expected 3 finite values (R_eff, R_env, R_saf), got {reward!r}")
+        if not 0.0 <= omega <= 1.0:
+            raise ValueError(f"omega {omega} outside [0, 1]")
+        if not (_same_omega(omega, state.omega) and _same_omega(omega, next_state.omega)):
+            raise ValueError(f"omega mismatch: transition {omega}, s {state.omega}, s' {next_state.omega}; "
+                             f"the ω of the action must be the ω of its graphs and of its reward")
+        state.validate()
+        if next_state is not state:
+            next_state.validate()
+
+        i = self._position
+        self._states[i] = state
+        self._next_states[i] = next_state
+        self._actions[i, : state.num_nodes] = actions
+        self._rewards[i] = reward
+        self._omegas[i] = omega
+        self._terminals[i] = terminal
+        self._position = (i + 1) % self.capacity
+        self._size = min(self._size + 1, self.capacity)
+        self.added += 1
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """`batch_size` transitions drawn uniformly with replacement (as the reference's buffer does)."""
+        if self._size == 0:
+            raise ValueError("cannot sample from an empty buffer")
+        indices = rng.integers(0, self._size, size=batch_size)
+        return self.batch(indices)
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
+        """The transitions at the given slots, packed (also used by tests to build a fixed batch)."""
+        indices = np.asarray(indices, np.int64)
+        states = [self._graph(self._states, i) for i in indices]
+        next_states = [self._graph(self._next_states, i) for i in indices]
+        actions = np.concatenate([self._actions[i, : g.num_nodes] for i, g in zip(indices, states)])
+        omegas = self._omegas[indices]
+        rewards = [scalarise(vector, omega) for vector, omega in zip(self._rewards[indices], omegas.tolist())]
+        return Batch(
+            states=pack(states),
+            actions=torch.from_numpy(actions),
+            rewards=torch.as_tensor(rewards, dtype=torch.float32),
+            next_states=pack(next_states),
+            terminals=torch.from_numpy(self._terminals[indices].astype(np.float32)),
+            omegas=torch.as_tensor(omegas, dtype=torch.float32),
+        )
+
+    def _graph(self, store: list[CompactGraph | None], index: int) -> CompactGraph:
+        graph = store[int(index)]
+        if graph is None or index >= self._size:
+            raise IndexError(f"slot {index} holds no transition (size {self._size})")
+        return graph
+
+    def reward_vector(self, index: int) -> np.ndarray:
+        """The stored (R_eff, R_env, R_saf) of a slot (for inspection and tests)."""
+        self._graph(self._states, index)
+        return self._rewards[index].copy()
+
+    def omega(self, index: int) -> float:
+        self._graph(self._states, index)
+        return float(self._omegas[index])
+
+    def nbytes(self) -> int:
+        """Bytes of array data held: each distinct graph once, plus the used rows of the fixed arrays."""
+        seen: set[int] = set()
+        total = 0
+        for store in (self._states, self._next_states):
+            for graph in store[: self._size]:
+                if graph is not None and id(graph) not in seen:
+                    seen.add(id(graph))
+                    total += graph.nodes.nbytes + graph.edges.nbytes
+        row = self._actions.itemsize * contract.N_MAX + 3 * 8 + 8 + 1
+        return total + row * self._size
+
+    # ----- persistence -------------------------------------------------------------------------------------
+
+    def save(self, path: Path) -> None:
+        """Write the buffer to `path` (npz, no pickle) atomically: readers see the old file or the whole new one.
+
+        Slots are written in physical order with the write position, so a loaded buffer samples exactly as the
+        saved one would have (resumed runs equal uninterrupted ones). Shared graphs are written once.
+        """
+        graph_row: dict[int, int] = {}
+        graphs: list[CompactGraph] = []
+
+        def row_of(graph: CompactGraph | None) -> int:
+            assert graph is not None
+            key = id(graph)
+            if key not in graph_row:
+                graph_row[key] = len(graphs)
+                graphs.append(graph)
+            return graph_row[key]
+
+        n = self._size
+        state_rows = np.array([row_of(g) for g in self._states[:n]], np.int64)
+        next_rows = np.array([row_of(g) for g in self._next_states[:n]], np.int64)
+        node_counts = np.array([g.num_nodes for g in graphs], np.int64)
+        edge_counts = np.array([g.num_edges for g in graphs], np.int64)
+        nodes = (np.concatenate([g.nodes for g in graphs]) if graphs
+                 else np.zeros((0, contract.NODE_FEATURES), np.float32))
+        edges = np.concatenate([g.edges for g in graphs]) if graphs else np.zeros(0, EDGE_DTYPE)
+        arrays = {
+            "format_version": np.array(FORMAT_VERSION),
+            "capacity": np.array(self.capacity),
+            "position": np.array(self._position),
+            "added": np.array(self.added),
+            "state_rows": state_rows,
+            "next_rows": next_rows,
+            "node_counts": node_counts,
+            "edge_counts": edge_counts,
+            "graph_omegas": np.array([g.omega for g in graphs], np.float64),
+            "nodes": nodes,
+            "edges": edges,
+            "actions": self._actions[:n],
+            "rewards": self._rewards[:n],
+            "omegas": self._omegas[:n],
+            "terminals": self._terminals[:n],
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as file:
+                np.savez(file, **arrays)  # uncompressed: graphs barely compress and saving must stay fast
+                file.flush()
+                os.fsync(file.fileno())
+            os.chmod(temp_name, 0o644)  # mkstemp makes 0600; the other run files are 0644 too
+            os.replace(temp_name, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(temp_name)
+            raise
+
+    @classmethod
+    def load(cls, path: Path) -> ReplayBuffer:
+        """Read a buffer written by `save` (same capacity, same slots, same write position, graphs shared)."""
+        with np.load(path, allow_pickle=False) as data:
+            version = int(data["format_version"])
+            if version != FORMAT_VERSION:
+                raise ValueError(f"{path}: replay format {version}, expected {FORMAT_VERSION}")
+            buffer = cls(int(data["capacity"]))
+            node_counts, edge_counts = data["node_counts"], data["edge_counts"]
+            node_starts = np.concatenate([[0], np.cumsum(node_counts)])
+            edge_starts = np.concatenate([[0], np.cumsum(edge_counts)])
+            nodes, edges, graph_omegas = data["nodes"], data["edges"], data["graph_omegas"]
+            # Views into the loaded arrays, not copies: one allocation for all graphs, as lean as on save.
+            graphs = [
+                CompactGraph(nodes[node_starts[k]: node_starts[k + 1]],
+                             edges[edge_starts[k]: edge_starts[k + 1]], float(graph_omegas[k]))
+                for k in range(len(node_counts))
+            ]
+            n = len(data["state_rows"])
+            buffer._states[:n] = [graphs[r] for r in data["state_rows"]]
+            buffer._next_states[:n] = [graphs[r] for r in data["next_rows"]]
+            buffer._actions[:n] = data["actions"]
+            buffer._rewards[:n] = data["rewards"]
+            buffer._omegas[:n] = data["omegas"]
+            buffer._terminals[:n] = data["terminals"]
+            buffer._size = n
+            buffer._position = int(data["position"])
+            buffer.added = int(data["added"])
+        return buffer

@@ -1,0 +1,175 @@
+"""TD3 (Fujimoto, van Hoof and Meger, 2018) on typed vehicle graphs, ω-conditioned.
+
+The hyperparameters are the reference's (reference-implementation.md §12): Adam 3·10⁻⁴ for both networks,
+batch 256, γ = 0.99, τ = 0.005, target policy noise N(0, 0.2²) clipped to ±0.5 m/s² (absolute, not scaled by
+the action bound), policy delay 2, exploration noise N(0, 0.5²) m/s², 25 000 uniform-random start steps and one
+update per environment step after them.
+
+One update, read top to bottom:
+
+1. target action  ã' = clip(π'(s') + clip(ε, −0.5, 0.5), a_min, a_max),  ε ~ N(0, 0.2²) per vehicle;
+2. target         y = r + γ·(1 − d)·min(Q1'(s', ã'), Q2'(s', ã')),  d = terminated (truncation bootstraps);
+   an s' without vehicles has V(s') = 0: nothing is left to control, and the critic's mean over no nodes is 0;
+3. critic loss    MSE(Q1(s, a), y) + MSE(Q2(s, a), y);
+4. every `policy_delay` critic updates: actor loss −mean Q1(s, π(s)), then Polyak averaging of both targets.
+
+ω is not an argument anywhere: it travels inside each graph (`CompactGraph.omega`), so s, s' and the reward of
+a transition are conditioned on the one ω stored with it (see `replay.py`).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model_export import contract
+from model_export.graphs import CompactGraph, PackedBatch, pack
+from model_export.networks import Actor, TwinCritic
+from model_export.replay import Batch
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """The reference's TD3 hyperparameters (accelerations in m/s²)."""
+
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    batch_size: int = 256
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    exploration_noise: float = 0.5
+    start_steps: int = 25_000
+
+
+@dataclass(frozen=True)
+class UpdateInfo:
+    """Losses of one update; `actor_loss` is None on the critic-only updates of the policy delay."""
+
+    critic_loss: float
+    actor_loss: float | None
+
+
+def graph_sizes(batch: PackedBatch) -> torch.Tensor:
+    """Vehicles per graph [G] (an empty graph has 0)."""
+    return torch.bincount(batch.graph_index, minlength=batch.num_graphs)
+
+
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """θ' ← τ·θ + (1 − τ)·θ'."""
+    with torch.no_grad():
+        for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
+            target_param.lerp_(param, tau)
+
+
+class TD3:
+    """Actor, twin critic, their targets and optimizers, and the update rule."""
+
+    def __init__(self, config: TD3Config = TD3Config(), a_min: float = contract.A_MIN,
+                 a_max: float = contract.A_MAX, seed: int = 0) -> None:
+        self.config = config
+        self.a_min = float(a_min)
+        self.a_max = float(a_max)
+        # The networks' init draws from torch's global generator; fork it so building an agent neither
+        # depends on nor disturbs anybody else's use of it.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.actor = Actor(a_min=a_min, a_max=a_max)
+            self.critic = TwinCritic(a_min=a_min, a_max=a_max)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr)
+        # Target policy smoothing noise has its own generator so that it is part of the checkpoint.
+        self.noise_generator = torch.Generator().manual_seed(seed)
+        self.critic_updates = 0
+
+    def act(self, state: CompactGraph, rng: np.random.Generator | None = None) -> np.ndarray:
+        """π(s) per vehicle (slot order); with `rng`, plus N(0, σ²) exploration noise, clipped to the bounds."""
+        if state.num_nodes == 0:
+            return np.zeros(0, np.float32)
+        with torch.no_grad():
+            action = self.actor.forward_packed(pack([state])).numpy().astype(np.float64)
+        if rng is not None:
+            action = action + rng.normal(0.0, self.config.exploration_noise, size=action.shape)
+        return np.clip(action, self.a_min, self.a_max).astype(np.float32)
+
+    def td_target(self, batch: Batch) -> torch.Tensor:
+        """y [G] = r + γ·(1 − d)·min(Q1', Q2')(s', clip(π'(s') + clipped noise)); draws the smoothing noise."""
+        cfg = self.config
+        with torch.no_grad():
+            next_policy = self.actor_target.forward_packed(batch.next_states)
+            noise = torch.randn(next_policy.shape, generator=self.noise_generator) * cfg.policy_noise
+            next_actions = (next_policy + noise.clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(self.a_min, self.a_max)
+            next_q1, next_q2 = self.critic_target(batch.next_states, next_actions)
+            # V(s') = 0 where s' has no vehicle (terminal-like): nothing is left to control until traffic
+            # arrives again, and bootstrapping across that gap would need a multi-step return. The critic gives
+            # 0 for an empty graph anyway; the mask makes the rule independent of that detail.
+            bootstrap = (1.0 - batch.terminals) * (graph_sizes(batch.next_states) > 0).float()
+            return batch.rewards + cfg.gamma * bootstrap * torch.min(next_q1, next_q2)
+
+    def update(self, batch: Batch) -> UpdateInfo:
+        """One critic step, and every `policy_delay`-th call also one actor step and the target updates."""
+        cfg = self.config
+        target_q = self.td_target(batch)
+        q1, q2 = self.critic(batch.states, batch.actions)
+        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        self.critic_updates += 1
+
+        actor_loss_value: float | None = None
+        if self.critic_updates % cfg.policy_delay == 0:
+            # Only the actor's parameters get gradients here: freezing the critic saves its weight gradients.
+            self.critic.requires_grad_(False)
+            actor_loss = -self.critic.q1(batch.states, self.actor.forward_packed(batch.states)).mean()
+            self.actor_optimizer.zero_grad()
+            actor_loss.backward()
+            self.actor_optimizer.step()
+            self.critic.requires_grad_(True)
+            soft_update(self.critic_target, self.critic, cfg.tau)
+            soft_update(self.actor_target, self.actor, cfg.tau)
+            actor_loss_value = actor_loss.item()
+        return UpdateInfo(critic_loss.item(), actor_loss_value)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything an update depends on (networks, targets, optimizers, noise generator, counter).
+
+        A deep copy: torch's state_dicts hold the live tensors, and an optimizer loading them would keep
+        sharing (and updating) them with this agent.
+        """
+        return copy.deepcopy({
+            "config": asdict(self.config),
+            "a_min": self.a_min,
+            "a_max": self.a_max,
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "noise_generator": self.noise_generator.get_state(),
+            "critic_updates": self.critic_updates,
+        })
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if TD3Config(**state["config"]) != self.config or (state["a_min"], state["a_max"]) != (self.a_min, self.a_max):
+            raise ValueError(f"checkpoint was made with {state['config']}, bounds [{state['a_min']}, "
+                             f"{state['a_max']}]; this agent has {asdict(self.config)}, [{self.a_min}, {self.a_max}]")
+        self.actor.load_state_dict(state["actor"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.noise_generator.set_state(state["noise_generator"])
+        self.critic_updates = int(state["critic_updates"])

@@ -1,0 +1,426 @@
+"""Train the ω-conditioned actor with TD3 in real SUMO, through `sim-harness serve --stdio`.
+
+    python -m model_export.train --scenario paper|reference --steps 300000 --seed S [--out runs/<scenario>/seed<S>]
+        [--resume] [--harness PATH] [--start-steps 25000] [--batch-size 256] [--eval-every 5000]
+        [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
+        [--episode-duration 0] [--shield off|on]
+
+The loop, top to bottom:
+
+- one ω ~ U[0, 1] per episode from the seeded generator; the episode's scenario seed is a function of
+  (seed, episode index) and is logged (`episodes.csv`), so every SUMO run can be repeated;
+- the first `--start-steps` steps act uniformly at random, later ones with π(s) + N(0, 0.5²), clipped;
+- every transition with at least one vehicle goes to the replay buffer with its ω; after the start steps, one
+  TD3 update per environment step;
+- evaluation at step 0 and at the end of the first episode after each multiple of `--eval-every`: the actor is
+  exported to ONNX (the export's own trace and checks) and evaluated by `sim-harness eval` over an ω sweep with
+  the shield off, i.e. by the RSU's own runtime, exactly as a shipped model would be;
+- the best evaluation by the reference's rule (fewest collisions, then more Pareto points, then higher
+  hypervolume) is kept as `best.onnx` and `best_actor.pt`;
+- every evaluation ends with a checkpoint (networks, optimizers, generators, counters, replay buffer, logs);
+  `--resume` continues from it and gives the same run as one never interrupted. Checkpoints are taken at
+  episode ends because a SUMO episode cannot be saved mid-way; for the same reason a run stops at the end of
+  the episode in which it reaches `--steps` (and checkpoints there).
+
+Outputs in `--out`: `training.csv` (one row per evaluation), `episodes.csv`, `best.onnx`, `best_actor.pt`,
+`actor.pt` (latest actor state_dict; both `.pt` files load with `model_export.export --checkpoint`),
+`checkpoint/`, `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written
+atomically.
+
+Cost (reference scenario, release harness, shared 2-core VM): ~31 steps/s once updates start, of which the TD3
+update is ~80 % (256 small graphs: per-op overhead, not arithmetic), sampling and packing ~12 %, the
+environment ~1 %; an evaluation with the defaults (11 ω × 10 episodes, 2 jobs) takes ~14 s. 300 000 steps
+project to ~2.7 h.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import io
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model_export import contract, export
+from model_export.env import IntersectionEnv, scalarise, to_graph
+from model_export.networks import Actor
+from model_export.replay import ReplayBuffer
+from model_export.scenes import random_scene
+from model_export.td3 import TD3, TD3Config
+
+EVAL_SEED = 7919
+"""Seed of every in-training evaluation: the same traffic each time, so evaluations compare policies only.
+Not `sim-harness eval`'s default (1), so that the final evaluation of a chosen model is on unseen traffic."""
+CHECKPOINT_VERSION = 1
+TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
+                    "critic_loss", "actor_loss", "updates", "eval_wall_s", "best")
+EPISODE_COLUMNS = ("episode", "start_step", "steps", "seed", "sumo_seed", "omega", "return", "r_eff", "r_env",
+                   "r_saf", "collisions", "arrivals", "terminated")
+PROGRESS_EVERY_S = 30.0
+# Settings a resumed run must share with the run it continues (`--steps` may grow).
+RESUME_KEYS = ("scenario", "seed", "start_steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes",
+               "eval_duration", "episode_duration", "shield")
+
+
+class TrainError(RuntimeError):
+    """Training cannot go on (a failed evaluation, an unusable checkpoint); the message says why."""
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m model_export.train", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", choices=("paper", "reference"), required=True)
+    parser.add_argument("--steps", type=int, default=300_000, help="environment steps (at least; see above)")
+    parser.add_argument("--seed", type=int, required=True)
+    parser.add_argument("--out", type=Path, default=None, help="default runs/<scenario>/seed<S>")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
+    parser.add_argument("--harness", type=Path, default=None,
+                        help="sim-harness binary (default $SIM_HARNESS, else target/release/sim-harness)")
+    parser.add_argument("--start-steps", type=int, default=TD3Config.start_steps)
+    parser.add_argument("--batch-size", type=int, default=TD3Config.batch_size)
+    parser.add_argument("--eval-every", type=int, default=5000)
+    parser.add_argument("--eval-omegas", type=int, default=11)
+    parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per ω (reference scenario)")
+    parser.add_argument("--eval-duration", type=float, default=120.0, help="simulated s per ω (paper scenario)")
+    parser.add_argument("--eval-jobs", type=int, default=2)
+    parser.add_argument("--episode-duration", type=float, default=0.0,
+                        help="simulated s per training episode (0: the scenario's own, paper 300, reference 100)")
+    parser.add_argument("--shield", choices=("on", "off"), default="off",
+                        help="safety shield while training (off: the policy learns from its own collisions)")
+    args = parser.parse_args(argv)
+    if args.out is None:
+        args.out = Path("runs") / args.scenario / f"seed{args.seed}"
+    for name in ("steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs"):
+        if getattr(args, name) <= 0:
+            parser.error(f"--{name.replace('_', '-')} must be positive")
+    if args.start_steps < 0:
+        parser.error("--start-steps must not be negative")
+    return args
+
+
+def resolve_harness(harness: Path | None) -> Path:
+    """The same rule as the environment's: argument, else $SIM_HARNESS, else the release build."""
+    if harness is None:
+        harness = Path(os.environ.get("SIM_HARNESS", "target/release/sim-harness"))
+    if not harness.is_file():
+        raise TrainError(f"sim-harness binary not found at {harness} (build it with cargo build --release "
+                         f"-p sim-harness, or pass --harness)")
+    return harness
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The scenario seed of training episode `episode`: reproducible, distinct per (seed, episode) with
+    overwhelming probability, and in [0, 2³¹) like every seed the environment accepts."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1, np.uint32)[0] >> 1)
+
+
+# ----- evaluation through the harness ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    step: int
+    hypervolume: float
+    front_size: int
+    collisions: int
+    crash_steps: int
+    wall_s: float
+
+    def rank(self) -> tuple[int, int, float]:
+        """The reference's checkpoint rule as a sort key (smaller is better)."""
+        return (self.collisions, -self.front_size, -self.hypervolume)
+
+
+def export_actor(actor: Actor, path: Path, source: str, seed: int) -> bytes:
+    """Trace the actor to ONNX with the export's contract and parity checks, write it atomically, return it."""
+    actor = copy.deepcopy(actor).eval()
+    with torch.random.fork_rng(devices=[]):  # exporting must not move any generator training depends on
+        model = export.trace_to_onnx(actor)
+    export.set_metadata(model, actor, seed, source)
+    export.verify_model(model, actor)
+    model_bytes = model.SerializeToString()
+    scene_rng = np.random.default_rng(seed)
+    scenes = [random_scene(scene_rng, f"random-{i}") for i in range(export.RANDOM_PARITY_SCENES)]
+    export.compare_backends(actor, model_bytes, scenes)
+    export.atomic_write_bytes(path, model_bytes)
+    return model_bytes
+
+
+def evaluate(agent: TD3, step: int, args: argparse.Namespace, harness: Path) -> EvalResult:
+    """Export the current actor and run `sim-harness eval` on it; its report gives the objectives."""
+    started = time.perf_counter()
+    eval_dir = args.out / "evals" / f"step{step:07d}"
+    # A leftover folder is from an interrupted run; its cached jobs may belong to other weights.
+    shutil.rmtree(eval_dir, ignore_errors=True)
+    model_path = eval_dir / "actor.onnx"
+    export_actor(agent.actor, model_path, f"train:{args.scenario}:seed{args.seed}:step{step}", args.seed)
+    command = [str(harness), "eval", "--model", str(model_path), "--scenario", args.scenario,
+               "--omegas", str(args.eval_omegas), "--seed", str(EVAL_SEED), "--shield", "off",
+               "--jobs", str(args.eval_jobs), "--out", str(eval_dir)]
+    if args.scenario == "reference":
+        command += ["--episodes", str(args.eval_episodes)]
+    else:
+        command += ["--duration", str(args.eval_duration)]
+    log_path = eval_dir / "eval.log"
+    with open(log_path, "wb") as log:
+        completed = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                   check=False)
+    if completed.returncode != 0:
+        tail = log_path.read_text(errors="replace")[-2000:]
+        raise TrainError(f"evaluation at step {step} failed (exit {completed.returncode}): "
+                         f"{' '.join(command)}\n{tail}")
+    report = json.loads((eval_dir / "report.json").read_text())
+    # The scenario's own objective definition: the reference's for its 4-vehicle episodes, the paper's otherwise.
+    front = report["fronts"][args.scenario]
+    shutil.rmtree(eval_dir / "jobs", ignore_errors=True)  # a restart cache only; the report has the results
+    return EvalResult(
+        step=step,
+        hypervolume=float(front["hypervolume"]),
+        front_size=len(front["points"]),
+        collisions=sum(int(r["collisions"]) for r in report["records"]),
+        crash_steps=sum(int(r["crash_steps"]) for r in report["records"]),
+        wall_s=time.perf_counter() - started,
+    )
+
+
+# ----- run state, logs and checkpoints ---------------------------------------------------------------------
+
+
+@dataclass
+class RunState:
+    """Counters and logs that a checkpoint carries besides the agent and the buffer."""
+
+    step: int = 0
+    episodes: int = 0
+    next_eval: int = 0
+    wall_s: float = 0.0  # training wall time before this process started (resumed runs)
+    best: dict[str, Any] | None = None
+    # Losses since the last evaluation (sums and counts, so a checkpoint between evaluations keeps them).
+    critic_loss_sum: float = 0.0
+    critic_loss_count: int = 0
+    actor_loss_sum: float = 0.0
+    actor_loss_count: int = 0
+    training_rows: list[dict[str, Any]] = field(default_factory=list)
+    episode_rows: list[dict[str, Any]] = field(default_factory=list)
+
+
+def atomic_write_csv(path: Path, columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(columns), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    export.atomic_write_bytes(path, text.getvalue().encode("utf-8"))
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    export.atomic_write_bytes(path, buffer.getvalue())
+
+
+def save_checkpoint(out: Path, args: argparse.Namespace, agent: TD3, buffer: ReplayBuffer,
+                    rng: np.random.Generator, run: RunState, wall_s: float) -> None:
+    """Replay first, under a name of its own, then the state that points to it: an interruption anywhere
+    leaves the previous checkpoint complete and usable."""
+    directory = out / "checkpoint"
+    replay_name = f"replay-{run.step:08d}.npz"
+    buffer.save(directory / replay_name)
+    state = {
+        "version": CHECKPOINT_VERSION,
+        "settings": {key: getattr(args, key) for key in RESUME_KEYS},
+        "agent": agent.state_dict(),
+        "rng": rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(),
+        "run": {**asdict(run), "wall_s": wall_s},
+        "replay": replay_name,
+        "replay_added": buffer.added,
+    }
+    atomic_torch_save(state, directory / "state.pt")
+    atomic_torch_save(agent.actor.state_dict(), out / "actor.pt")
+    for old in directory.glob("replay-*.npz"):
+        if old.name != replay_name:
+            old.unlink()
+
+
+def load_checkpoint(out: Path, args: argparse.Namespace, agent: TD3,
+                    rng: np.random.Generator) -> tuple[ReplayBuffer, RunState]:
+    directory = out / "checkpoint"
+    path = directory / "state.pt"
+    if not path.is_file():
+        raise TrainError(f"--resume: no checkpoint at {path}")
+    # Our own file; it holds numpy generator states (plain dicts of ints), which the weights-only loader accepts.
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise TrainError(f"{path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
+    settings = {key: getattr(args, key) for key in RESUME_KEYS}
+    differing = {k: (state["settings"][k], v) for k, v in settings.items() if state["settings"][k] != v}
+    if differing:
+        raise TrainError(f"--resume with settings other than the checkpoint's (checkpoint, now): {differing}")
+    agent.load_state_dict(state["agent"])
+    rng.bit_generator.state = state["rng"]
+    torch.set_rng_state(state["torch_rng"])
+    buffer = ReplayBuffer.load(directory / state["replay"])
+    if buffer.added != state["replay_added"]:
+        raise TrainError(f"{directory / state['replay']}: {buffer.added} transitions, the checkpoint expects "
+                         f"{state['replay_added']}")
+    return buffer, RunState(**state["run"])
+
+
+def write_logs(out: Path, run: RunState) -> None:
+    atomic_write_csv(out / "training.csv", TRAINING_COLUMNS, run.training_rows)
+    atomic_write_csv(out / "episodes.csv", EPISODE_COLUMNS, run.episode_rows)
+
+
+# ----- the training loop -----------------------------------------------------------------------------------
+
+
+def mean_or_nan(total: float, count: int) -> float:
+    return total / count if count else math.nan
+
+
+def train(args: argparse.Namespace) -> RunState:
+    harness = resolve_harness(args.harness)
+    # One thread: SUMO and the harness need the other core, and on 2 shared cores torch's thread pool
+    # oversubscribes (an update measured 50× slower with 2 threads than with 1 under load).
+    torch.set_num_threads(1)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    config = TD3Config(batch_size=args.batch_size, start_steps=args.start_steps)
+    agent = TD3(config, seed=args.seed)
+    # One generator for ω, random start actions, exploration noise and minibatch sampling: one state to save.
+    rng = np.random.default_rng(args.seed)
+    if args.resume:
+        buffer, run = load_checkpoint(out, args, agent, rng)
+        print(f"[train] resumed at step {run.step}, episode {run.episodes}, buffer {len(buffer)}", file=sys.stderr)
+    else:
+        buffer, run = ReplayBuffer(), RunState()
+    process_start = time.perf_counter()
+    wall_before = run.wall_s
+
+    def wall_s() -> float:
+        return wall_before + time.perf_counter() - process_start
+
+    def evaluate_and_checkpoint() -> None:
+        result = evaluate(agent, run.step, args, harness)
+        is_best = run.best is None or result.rank() < EvalResult(**run.best).rank()
+        if is_best:
+            run.best = asdict(result)
+            evaluated = out / "evals" / f"step{run.step:07d}" / "actor.onnx"
+            export.atomic_write_bytes(out / "best.onnx", evaluated.read_bytes())
+            atomic_torch_save(agent.actor.state_dict(), out / "best_actor.pt")
+        run.training_rows.append({
+            "step": run.step, "wall_s": round(wall_s(), 3), "episodes": run.episodes,
+            "hypervolume": result.hypervolume, "front_size": result.front_size, "collisions": result.collisions,
+            "crash_steps": result.crash_steps, "critic_loss": mean_or_nan(run.critic_loss_sum, run.critic_loss_count),
+            "actor_loss": mean_or_nan(run.actor_loss_sum, run.actor_loss_count), "updates": agent.critic_updates,
+            "eval_wall_s": round(result.wall_s, 3), "best": int(is_best),
+        })
+        run.critic_loss_sum, run.critic_loss_count, run.actor_loss_sum, run.actor_loss_count = 0.0, 0, 0.0, 0
+        run.next_eval = (run.step // args.eval_every + 1) * args.eval_every
+        print(f"[train] eval at step {run.step}: hypervolume {result.hypervolume:.4f}, front {result.front_size}, "
+              f"collisions {result.collisions}{' (best)' if is_best else ''}, {result.wall_s:.1f} s",
+              file=sys.stderr)
+        checkpoint()
+
+    def checkpoint() -> None:
+        write_logs(out, run)
+        save_checkpoint(out, args, agent, buffer, rng, run, wall_s())
+
+    if not args.resume:
+        evaluate_and_checkpoint()  # step 0: the untrained policy
+
+    env = IntersectionEnv(scenario=args.scenario, duration_s=args.episode_duration, shield=args.shield == "on",
+                          harness=str(harness), work_dir=str(out / "env"))
+    a_min, a_max = agent.a_min, agent.a_max
+    last_progress = time.perf_counter()
+    steps_at_progress = run.step
+    try:
+        while run.step < args.steps:
+            # ---- one episode: one ω, one scenario seed ----
+            omega = float(np.float32(rng.uniform(0.0, 1.0)))  # as the harness will hold it (f32)
+            seed = episode_seed(args.seed, run.episodes)
+            observation, info = env.reset(seed=seed, options={"omega": omega})
+            state = to_graph(observation)
+            totals = np.zeros(3)
+            episode_return, collisions, arrivals, start_step = 0.0, 0, 0, run.step
+            done = False
+            while not done:
+                n = state.num_nodes
+                if run.step < args.start_steps:
+                    actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
+                else:
+                    actions = agent.act(state, rng)
+                full = np.zeros(contract.N_MAX, np.float32)  # the env's action space: one value per slot
+                full[:n] = actions
+                observation, reward, terminated, truncated, info = env.step(full)
+                next_state = to_graph(observation)
+                if n > 0:  # with no vehicle there was no decision to learn from
+                    buffer.add(state, actions, reward, omega, next_state, terminated)
+                run.step += 1
+                if run.step > args.start_steps and len(buffer) > 0:
+                    update = agent.update(buffer.sample(args.batch_size, rng))
+                    run.critic_loss_sum += update.critic_loss
+                    run.critic_loss_count += 1
+                    if update.actor_loss is not None:
+                        run.actor_loss_sum += update.actor_loss
+                        run.actor_loss_count += 1
+                totals += reward
+                episode_return += float(scalarise(reward, omega))
+                collisions += int(info["collisions"])
+                arrivals += int(info["arrivals"])
+                state = next_state
+                done = terminated or truncated
+
+                now = time.perf_counter()
+                if now - last_progress >= PROGRESS_EVERY_S:
+                    rate = (run.step - steps_at_progress) / (now - last_progress)
+                    last = run.training_rows[-1] if run.training_rows else None
+                    last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
+                                 f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
+                    print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s, episodes {run.episodes}, "
+                          f"buffer {len(buffer)}; {last_text}", file=sys.stderr)
+                    last_progress, steps_at_progress = now, run.step
+
+            run.episodes += 1
+            run.episode_rows.append({
+                "episode": run.episodes - 1, "start_step": start_step, "steps": run.step - start_step, "seed": seed,
+                "sumo_seed": int(info["sumo_seed"]), "omega": omega, "return": episode_return,
+                # Plain Python numbers: the checkpoint carries these rows and loads weights-only.
+                "r_eff": float(totals[0]), "r_env": float(totals[1]), "r_saf": float(totals[2]),
+                "collisions": collisions, "arrivals": arrivals, "terminated": int(terminated),
+            })
+            # ---- at an episode end: evaluate when due, checkpoint at the end of the run ----
+            if run.step >= run.next_eval:
+                evaluate_and_checkpoint()
+            elif run.step >= args.steps:
+                checkpoint()
+    finally:
+        env.close()
+    print(f"[train] done: {run.step} steps, {run.episodes} episodes, {wall_s():.0f} s; best "
+          f"{run.best}", file=sys.stderr)
+    return run
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        train(args)
+    except (TrainError, export.ExportError) as error:
+        raise SystemExit(f"model_export.train: error: {error}") from None
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,267 @@
+"""TD3 and the replay buffer on synthetic graphs: learning signal, target networks, policy delay, ω bookkeeping,
+persistence and memory."""
+
+from __future__ import annotations
+
+import tracemalloc
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model_export import contract
+from model_export.env import scalarise
+from model_export.graphs import EDGE_DTYPE, CompactGraph
+from model_export.replay import ReplayBuffer
+from model_export.td3 import TD3, TD3Config
+
+
+def random_graph(rng: np.random.Generator, omega: float, nodes: int | None = None,
+                 edges: int | None = None) -> CompactGraph:
+    """A valid graph: features on their normalised ranges, random typed edges, at most one per ordered vehicle
+    pair and no self-loops, sorted by (target, relation, source) as the harness sends them."""
+    n = int(rng.integers(1, 9)) if nodes is None else nodes
+    features = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(0, 1, n), rng.uniform(-1, 1, n),
+                                rng.integers(0, 2, n)]).astype(np.float32)
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
+    m = int(rng.integers(0, len(pairs) + 1)) if edges is None else edges
+    chosen = np.array([pairs[k] for k in rng.choice(len(pairs), size=m, replace=False)], np.int64).reshape(m, 2)
+    rel = rng.integers(0, contract.RELATIONS, m)
+    order = np.lexsort((chosen[:, 0], rel, chosen[:, 1]))
+    edge_list = np.zeros(m, EDGE_DTYPE)
+    if m:
+        edge_list["src"], edge_list["dst"], edge_list["rel"] = chosen[order, 0], chosen[order, 1], rel[order]
+        edge_list["feat"] = rng.uniform(0, 1, (m, 2))
+    graph = CompactGraph(features, edge_list, float(np.float32(omega)))
+    graph.validate()
+    return graph
+
+
+def fill(buffer: ReplayBuffer, rng: np.random.Generator, transitions: int, episode_length: int = 8) -> None:
+    """Episodes of chained graphs (s' of one step is s of the next), one ω per episode."""
+    added = 0
+    while added < transitions:
+        omega = float(np.float32(rng.uniform()))
+        state = random_graph(rng, omega)
+        for t in range(episode_length):
+            next_state = random_graph(rng, omega)
+            terminal = t == episode_length - 1 and bool(rng.integers(0, 2))
+            reward = np.array([rng.uniform(0, 1), rng.uniform(-1, 0), -10.0 * (rng.uniform() < 0.1)])
+            buffer.add(state, rng.uniform(-5, 5, state.num_nodes).astype(np.float32), reward, omega,
+                       next_state, terminal)
+            state = next_state
+            added += 1
+            if added == transitions:
+                return
+
+
+def small_config(**changes: float) -> TD3Config:
+    return TD3Config(batch_size=32, start_steps=0, **changes)
+
+
+def parameters(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread() -> Iterator[None]:
+    """As in training (train.py): on a shared 2-core machine, more threads oversubscribe and run 50× slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def buffer() -> ReplayBuffer:
+    buffer = ReplayBuffer(capacity=1000)
+    fill(buffer, np.random.default_rng(5), 64)
+    return buffer
+
+
+def test_critic_loss_falls_on_a_fixed_batch(buffer: ReplayBuffer) -> None:
+    agent = TD3(small_config(), seed=0)
+    batch = buffer.batch(np.arange(64))
+    losses = [agent.update(batch).critic_loss for _ in range(40)]
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses  # halves in 40 steps at lr 3e-4
+
+
+def test_targets_follow_by_tau_and_only_on_delayed_updates(buffer: ReplayBuffer) -> None:
+    tau = 0.005
+    agent = TD3(small_config(tau=tau, policy_delay=2), seed=1)
+    batch = buffer.batch(np.arange(32))
+    actor0, critic0 = parameters(agent.actor), parameters(agent.critic)
+    actor_target0, critic_target0 = parameters(agent.actor_target), parameters(agent.critic_target)
+    assert same(actor0, actor_target0) and same(critic0, critic_target0)  # targets start as copies
+
+    first = agent.update(batch)  # critic only
+    assert first.actor_loss is None
+    assert not same(parameters(agent.critic), critic0)
+    assert same(parameters(agent.actor), actor0)
+    assert same(parameters(agent.actor_target), actor_target0)
+    assert same(parameters(agent.critic_target), critic_target0)
+
+    second = agent.update(batch)  # critic, actor, then targets
+    assert second.actor_loss is not None
+    assert not same(parameters(agent.actor), actor0)
+    for online, old_target, new_target in ((agent.actor, actor_target0, agent.actor_target),
+                                           (agent.critic, critic_target0, agent.critic_target)):
+        for theta, old, new in zip(online.parameters(), old_target, new_target.parameters(), strict=True):
+            expected = (1 - tau) * old + tau * theta.detach()
+            torch.testing.assert_close(new.detach(), expected, rtol=0, atol=1e-6)  # f32 rounding of the lerp
+
+
+def test_policy_delay(buffer: ReplayBuffer) -> None:
+    agent = TD3(small_config(policy_delay=3), seed=2)
+    batch = buffer.batch(np.arange(32))
+    actor_changed = []
+    for _ in range(9):
+        before = parameters(agent.actor)
+        info = agent.update(batch)
+        actor_changed.append((info.actor_loss is not None, not same(before, parameters(agent.actor))))
+    assert actor_changed == [(False, False), (False, False), (True, True)] * 3
+    assert agent.critic_updates == 9
+
+
+def test_rewards_are_scalarised_with_the_stored_omega() -> None:
+    rng = np.random.default_rng(3)
+    buffer = ReplayBuffer(capacity=100)
+    fill(buffer, rng, 40, episode_length=5)
+    batch = buffer.batch(np.arange(40))
+    omegas = np.array([buffer.omega(i) for i in range(40)])
+    vectors = np.stack([buffer.reward_vector(i) for i in range(40)])
+    by_hand = omegas * vectors[:, 0] + (1 - omegas) * vectors[:, 1] + vectors[:, 2]
+    np.testing.assert_allclose(batch.rewards.numpy(), by_hand, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose([scalarise(v, w) for v, w in zip(vectors, omegas)], by_hand, rtol=1e-12)
+    # The same ω conditions s and s' of every transition (the networks read it from the packed graphs).
+    np.testing.assert_array_equal(batch.states.omega[:, 0].numpy(), omegas.astype(np.float32))
+    np.testing.assert_array_equal(batch.next_states.omega[:, 0].numpy(), omegas.astype(np.float32))
+    # Eight episodes, eight ω: the check above is not satisfied by a constant ω.
+    assert len(set(omegas.tolist())) == 8
+
+
+def test_add_rejects_an_omega_other_than_the_graphs() -> None:
+    rng = np.random.default_rng(4)
+    buffer = ReplayBuffer(capacity=10)
+    state, next_state = random_graph(rng, 0.25), random_graph(rng, 0.25)
+    other = random_graph(rng, 0.75)
+    actions = np.zeros(state.num_nodes, np.float32)
+    reward = np.array([1.0, -0.5, 0.0])
+    with pytest.raises(ValueError, match="omega mismatch"):
+        buffer.add(state, actions, reward, 0.75, next_state, False)  # reward ω ≠ graphs' ω
+    with pytest.raises(ValueError, match="omega mismatch"):
+        buffer.add(state, actions, reward, 0.25, other, False)  # s' conditioned on another ω
+    with pytest.raises(ValueError, match="actions"):
+        buffer.add(state, actions[:-1], reward, 0.25, next_state, False)
+    with pytest.raises(ValueError, match="no vehicles"):
+        empty = CompactGraph(np.zeros((0, 4), np.float32), np.zeros(0, EDGE_DTYPE), 0.25)
+        buffer.add(empty, np.zeros(0, np.float32), reward, 0.25, next_state, False)
+    assert len(buffer) == 0
+
+
+def test_target_bootstraps_only_from_nonterminal_nonempty_next_states() -> None:
+    rng = np.random.default_rng(6)
+    buffer = ReplayBuffer(capacity=10)
+    empty = CompactGraph(np.zeros((0, 4), np.float32), np.zeros(0, EDGE_DTYPE), 0.5)
+    cases = [(random_graph(rng, 0.5, nodes=4), False),  # truncated or ongoing: bootstraps
+             (random_graph(rng, 0.5, nodes=4), True),  # terminated: no bootstrap
+             (empty, False)]  # nobody left: V = 0
+    for next_state, terminal in cases:
+        state = random_graph(rng, 0.5, nodes=3)
+        buffer.add(state, np.ones(3, np.float32), np.array([0.5, -0.2, 0.0]), 0.5, next_state, terminal)
+    agent = TD3(small_config(), seed=7)
+    batch = buffer.batch([0, 1, 2])
+    target = agent.td_target(batch)
+    assert float(target[0]) != pytest.approx(float(batch.rewards[0]), abs=1e-6)
+    assert float(target[1]) == pytest.approx(float(batch.rewards[1]), abs=1e-7)
+    assert float(target[2]) == pytest.approx(float(batch.rewards[2]), abs=1e-7)
+
+
+def test_replay_is_fifo() -> None:
+    rng = np.random.default_rng(8)
+    buffer = ReplayBuffer(capacity=5)
+    fill(buffer, rng, 7, episode_length=7)
+    assert len(buffer) == 5 and buffer.added == 7
+    # Slots 0 and 1 now hold transitions 5 and 6: their s is s' of the transition before them.
+    assert buffer._states[0] is buffer._next_states[4]
+    assert buffer._states[1] is buffer._next_states[0]
+
+
+def test_replay_save_load_round_trip(tmp_path: Path) -> None:
+    rng = np.random.default_rng(9)
+    buffer = ReplayBuffer(capacity=50)
+    fill(buffer, rng, 73)  # wrapped around: the write position is mid-buffer
+    path = tmp_path / "replay.npz"
+    buffer.save(path)
+    assert [p.name for p in tmp_path.iterdir()] == ["replay.npz"]  # no temp file left
+    loaded = ReplayBuffer.load(path)
+    assert (len(loaded), loaded.added, loaded._position) == (len(buffer), buffer.added, buffer._position)
+    a, b = buffer.sample(16, np.random.default_rng(1)), loaded.sample(16, np.random.default_rng(1))
+    for name in ("actions", "rewards", "terminals", "omegas"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    for field in ("nodes", "edge_src", "edge_dst", "edge_rel", "edge_feat", "omega", "graph_index"):
+        assert torch.equal(getattr(a.states, field), getattr(b.states, field)), field
+        assert torch.equal(getattr(a.next_states, field), getattr(b.next_states, field)), field
+    # Shared graphs stay shared (the file holds each observation once).
+    shared = sum(buffer._states[i] is buffer._next_states[i - 1] for i in range(1, 50))
+    assert shared > 30
+    assert sum(loaded._states[i] is loaded._next_states[i - 1] for i in range(1, 50)) == shared
+    # Adding continues at the same place after loading.
+    fill(loaded, np.random.default_rng(10), 1)
+    assert loaded._position == (buffer._position + 1) % 50
+
+
+def test_replay_memory_fits_300k_paper_transitions() -> None:
+    """~20 vehicles and ~200 edges per observation: 300 000 transitions must stay near 1 GB."""
+    rng = np.random.default_rng(11)
+    omega = 0.3
+    graphs = [random_graph(rng, omega, nodes=20, edges=200) for _ in range(2001)]
+    actions = [np.zeros(20, np.float32) for _ in range(2000)]
+    reward = np.array([0.5, -0.5, 0.0])
+    tracemalloc.start()
+    buffer = ReplayBuffer(capacity=2000)
+    before = tracemalloc.get_traced_memory()[0]
+    for t in range(2000):
+        buffer.add(graphs[t], actions[t], reward, omega, graphs[t + 1], False)
+    after = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    # Graphs were allocated before tracing: what add() costs per transition is small, no copies of graphs.
+    assert (after - before) / 2000 < 200
+    per_transition = buffer.nbytes() / 2000
+    graph_bytes = graphs[0].nodes.nbytes + graphs[0].edges.nbytes
+    assert per_transition < graph_bytes + 200  # each graph counted once, not twice
+    assert 300_000 * (per_transition + 400) < 1.1e9  # + object overhead of a graph and its two arrays
+
+
+def test_exploration_stays_in_bounds_and_is_centred_on_the_policy() -> None:
+    rng = np.random.default_rng(12)
+    agent = TD3(small_config(), seed=3)
+    state = random_graph(rng, 0.6, nodes=6)
+    greedy = agent.act(state)
+    noisy = np.stack([agent.act(state, rng) for _ in range(400)])
+    assert noisy.shape == (400, 6) and noisy.dtype == np.float32
+    assert noisy.min() >= contract.A_MIN and noisy.max() <= contract.A_MAX
+    unclipped = np.abs(greedy) < 3.0  # far from the bounds, clipping does not bias the mean
+    np.testing.assert_allclose(noisy.mean(0)[unclipped], greedy[unclipped], atol=0.1)
+    assert noisy.std(0)[unclipped] == pytest.approx(0.5, rel=0.15)
+
+
+def test_state_dict_round_trip_gives_identical_updates(buffer: ReplayBuffer) -> None:
+    a = TD3(small_config(), seed=4)
+    batch = buffer.batch(np.arange(32))
+    for _ in range(3):
+        a.update(batch)
+    b = TD3(small_config(), seed=99)
+    b.load_state_dict(a.state_dict())
+    for _ in range(3):
+        assert a.update(batch) == b.update(batch)
+    assert same(parameters(a.actor), parameters(b.actor))
+    assert same(parameters(a.critic_target), parameters(b.critic_target))
+    with pytest.raises(ValueError, match="checkpoint was made with"):
+        TD3(TD3Config(batch_size=64), seed=0).load_state_dict(a.state_dict())

@@ -1,0 +1,103 @@
+"""Short real training runs: real SUMO through the debug `sim-harness` (built by `cargo test` before pytest),
+in-training evaluation through `sim-harness eval`, checkpoints, and resume equivalence."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from model_export import contract, export, train
+from model_export.scenes import random_scene
+
+HARNESS = Path(__file__).resolve().parents[2] / "target" / "debug" / "sim-harness"
+pytestmark = pytest.mark.skipif(not HARNESS.is_file(),
+                                reason=f"{HARNESS} not built (cargo test builds it before pytest runs)")
+
+# Reference scenario with 10 s episodes (99 transitions each), so that a few hundred steps span several
+# episodes: evaluations fall at steps 0, 198 and 396, and a 150-step run stops at the end of episode 2.
+COMMON = ["--scenario", "reference", "--seed", "3", "--harness", str(HARNESS), "--start-steps", "100",
+          "--batch-size", "32", "--eval-every", "150", "--eval-omegas", "3", "--eval-episodes", "1",
+          "--eval-jobs", "2", "--episode-duration", "10"]
+TIMING_COLUMNS = ("wall_s", "eval_wall_s")
+
+
+def run(out: Path, steps: int, *extra: str) -> train.RunState:
+    return train.train(train.parse_args([*COMMON, "--steps", str(steps), "--out", str(out), *extra]))
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as file:
+        return list(csv.DictReader(file))
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    threads = torch.get_num_threads()  # train() sets one thread; give the rest of the session its own
+    out = tmp_path_factory.mktemp("straight")
+    run(out, 300)
+    yield out
+    torch.set_num_threads(threads)
+
+
+def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, tmp_path: Path) -> None:
+    rows = read_csv(straight / "training.csv")
+    assert [int(r["step"]) for r in rows] == [0, 198, 396]  # step 0, then the first episode end after 150, 300
+    assert set(train.TRAINING_COLUMNS) <= set(rows[0])
+    for row in rows:
+        assert float(row["hypervolume"]) >= 0 and int(row["front_size"]) >= 1 and int(row["collisions"]) >= 0
+    assert rows[0]["critic_loss"] == "nan" and float(rows[2]["critic_loss"]) > 0  # updates after step 100
+    assert int(rows[2]["updates"]) == 396 - 100
+    assert sum(int(r["best"]) for r in rows) >= 1 and rows[0]["best"] == "1"
+
+    episodes = read_csv(straight / "episodes.csv")
+    assert [int(e["steps"]) for e in episodes] == [99] * 4
+    assert len({e["seed"] for e in episodes}) == 4 and len({e["omega"] for e in episodes}) == 4
+    assert [int(e["seed"]) for e in episodes] == [train.episode_seed(3, i) for i in range(4)]
+
+    state = torch.load(straight / "checkpoint" / "state.pt", weights_only=True)
+    assert state["run"]["step"] == 396 and state["replay"] == "replay-00000396.npz"
+    assert [p.name for p in (straight / "checkpoint").glob("replay-*.npz")] == ["replay-00000396.npz"]
+    # Every transition had vehicles on this scenario (4 vehicles, 10 s): all 396 are in the buffer.
+    assert state["replay_added"] == 396
+
+    # best.onnx runs in onnxruntime and equals the best actor's torch output; best_actor.pt re-exports.
+    session = ort.InferenceSession(str(straight / "best.onnx"), providers=["CPUExecutionProvider"])
+    scene = random_scene(np.random.default_rng(0), "check", vehicles=6)
+    (onnx_out,) = session.run([contract.OUTPUT_NAME], scene.inputs())
+    actor, _ = export.build_actor(0, straight / "best_actor.pt", contract.A_MIN, contract.A_MAX)
+    with torch.no_grad():
+        torch_out = actor(*(torch.from_numpy(scene.inputs()[name]) for name in contract.INPUT_NAMES)).numpy()
+    np.testing.assert_allclose(onnx_out, torch_out, atol=export.TOLERANCE)
+    assert export.main(["--checkpoint", str(straight / "best_actor.pt"), "--out", str(tmp_path / "re.onnx"),
+                        "--golden-scenes", str(tmp_path / "none.json")]) == 0
+
+
+def test_resumed_run_equals_an_uninterrupted_one(straight: Path, tmp_path: Path) -> None:
+    first = run(tmp_path, 150)
+    assert first.step == 198  # stopped at the end of the episode in which it reached 150
+    resumed = run(tmp_path, 300, "--resume")
+    assert resumed.step == 396
+    straight_actor = torch.load(straight / "actor.pt", weights_only=True)
+    resumed_actor = torch.load(tmp_path / "actor.pt", weights_only=True)
+    assert straight_actor.keys() == resumed_actor.keys()
+    for name, tensor in straight_actor.items():
+        assert torch.equal(tensor, resumed_actor[name]), name
+    assert read_csv(tmp_path / "episodes.csv") == read_csv(straight / "episodes.csv")
+
+    def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+        return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
+
+    assert without_timing(read_csv(tmp_path / "training.csv")) == without_timing(read_csv(straight / "training.csv"))
+    assert (tmp_path / "best.onnx").read_bytes() == (straight / "best.onnx").read_bytes()
+
+
+def test_resume_refuses_other_settings(straight: Path) -> None:
+    with pytest.raises(train.TrainError, match="settings other than the checkpoint"):
+        train.train(train.parse_args([*COMMON[:-2], "--episode-duration", "20", "--steps", "600",
+                                      "--out", str(straight), "--resume"]))
