@@ -30,6 +30,7 @@ mod scene;
 use cortex_m::delay::Delay;
 use cortex_m_rt::entry;
 use panic_halt as _;
+use rsu_runtime::auth::KeySet;
 use rsu_runtime::graph::{E_MAX, N_MAX};
 use rsu_runtime::map::IntersectionMap;
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
@@ -70,7 +71,7 @@ type RoadsideUnit = Rsu<'static, Actor, N_MAX, E_MAX, TRACKED>;
 /// What the loop runs on, all in static storage.
 struct App {
     rsu: &'static mut RoadsideUnit,
-    scene: &'static Scene,
+    scene: &'static mut Scene,
     link: &'static mut Loopback<LINK_BYTES>,
 }
 
@@ -84,12 +85,18 @@ struct App {
 /// in turn and are gone before the loop starts, instead of adding up in `main`'s frame forever.
 fn init() -> Option<App> {
     let map = init_map()?;
-    Some(App { scene: init_scene()?, link: init_link()?, rsu: init_rsu(map)? })
+    // Blank or short key material stops the unit: it must not run under a known key.
+    let keys = KeySet::from_bytes(KEYS).ok()?;
+    Some(App { scene: init_scene(keys.clone())?, link: init_link()?, rsu: init_rsu(map, keys)? })
 }
 
 /// The paper's intersection as postcard (written by build.rs): in the field the map is data too,
 /// configured per junction rather than compiled in as geometry.
 static PAPER_MAP: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/paper.map"));
+
+/// The RSU's keys (written by build.rs from `RSU_KEY_FILE`, or fresh per build): configuration, not
+/// source. On a board they would be read from a provisioned flash sector.
+static KEYS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/rsu.keys"));
 
 #[inline(never)]
 fn init_map() -> Option<&'static IntersectionMap> {
@@ -98,8 +105,8 @@ fn init_map() -> Option<&'static IntersectionMap> {
 }
 
 #[inline(never)]
-fn init_scene() -> Option<&'static Scene> {
-    cortex_m::singleton!(: Scene = Scene::paper()).map(|scene| &*scene)
+fn init_scene(keys: KeySet) -> Option<&'static mut Scene> {
+    cortex_m::singleton!(: Scene = Scene::paper(keys))
 }
 
 #[inline(never)]
@@ -109,9 +116,9 @@ fn init_link() -> Option<&'static mut Loopback<LINK_BYTES>> {
 
 #[inline(never)]
 #[expect(clippy::mut_from_ref, reason = "the `&mut` is the singleton's static, not a reborrow of `map`")]
-fn init_rsu(map: &'static IntersectionMap) -> Option<&'static mut RoadsideUnit> {
+fn init_rsu(map: &'static IntersectionMap, keys: KeySet) -> Option<&'static mut RoadsideUnit> {
     let policy = NativeActor::new(EMBEDDED_WEIGHTS.view());
-    cortex_m::singleton!(: RoadsideUnit = Rsu::new(map, policy, RsuConfig::default(), &PRESETS))
+    cortex_m::singleton!(: RoadsideUnit = Rsu::new(map, policy, RsuConfig::default(), &PRESETS, keys))
 }
 
 #[entry]

@@ -95,8 +95,8 @@ pub fn repaint_free_stack() -> usize {
 }
 
 /// Prints the counters, static RAM and the stack high-water marks (`init_stack` from
-/// [`repaint_free_stack`]), then ends the QEMU run: exit status 0 when the RSU ticked, advised and
-/// kept its stack inside the region.
+/// [`repaint_free_stack`]), then ends the QEMU run: exit status 0 when the RSU ticked, advised,
+/// authenticated every report of the scene and kept its stack inside the region.
 pub fn report(stats: RsuStats, link_errors: u32, now_ms: u64, init_stack: usize) -> ! {
     let data = addr!(__edata) - addr!(__sdata);
     let bss = addr!(__ebss) - addr!(__sbss);
@@ -105,12 +105,13 @@ pub fn report(stats: RsuStats, link_errors: u32, now_ms: u64, init_stack: usize)
     let high_water = high_water_bytes();
     hprintln!("rsu-firmware under QEMU mps2-an500, {} ms on the RSU clock", now_ms);
     hprintln!(
-        "ticks {} reports {} advised {} local_planning {} rejected_frames {} stale_dropped {} link_errors {}",
+        "ticks {} reports {} advised {} local_planning {} rejected_frames {} auth_failures {} stale_dropped {} link_errors {}",
         stats.ticks,
         stats.reports,
         stats.advised,
         stats.local_planning,
         stats.rejected_frames,
+        auth_failures(&stats),
         stats.stale_dropped,
         link_errors
     );
@@ -121,9 +122,18 @@ pub fn report(stats: RsuStats, link_errors: u32, now_ms: u64, init_stack: usize)
         high_water,
         stack_region
     );
-    let ok = stats.ticks > 0 && stats.advised > 0 && link_errors == 0 && high_water.max(init_stack) < stack_region;
+    let ok = stats.ticks > 0
+        && stats.advised > 0
+        && auth_failures(&stats) == 0
+        && link_errors == 0
+        && high_water.max(init_stack) < stack_region;
     debug::exit(if ok { debug::EXIT_SUCCESS } else { debug::EXIT_FAILURE });
     loop {
         cortex_m::asm::wfi();
     }
+}
+
+/// Frames refused as unauthenticated, tampered, wrong-key or replayed: the scene signs everything, so 0.
+fn auth_failures(stats: &RsuStats) -> u64 {
+    stats.rejected_unauthenticated + stats.rejected_tampered + stats.rejected_wrong_key + stats.rejected_replayed
 }

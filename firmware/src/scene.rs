@@ -9,12 +9,14 @@
 //! RSU's `N_MAX = 32` controlled slots, so every tick exercises the nearest-vehicle selection and
 //! the over-capacity advisories as well as the graph build, the RGCN and the shield. (The shield is
 //! conservative in traffic this dense: most vehicles get a local-planning advisory, a few an
-//! acceleration.)
+//! acceleration.) Every report is tagged with its vehicle's key and carries the next sequence number, so
+//! the RSU runs its real authentication on the scene.
 
 use embedded_io::Write;
 use heapless::Vec;
+use rsu_runtime::auth::KeySet;
 use rsu_runtime::map::{MAX_PATHS, PathGeometry, paper_paths};
-use rsu_runtime::message::{MAX_COBS_FRAME_LEN, Message, Powertrain, VehicleReport, encode_cobs_frame};
+use rsu_runtime::message::{Frame, MAX_COBS_FRAME_LEN, Message, Powertrain, Sender, VehicleReport, encode_cobs_frame};
 
 /// Vehicles in the scene.
 pub const VEHICLES: usize = 36;
@@ -30,12 +32,17 @@ const LOOP_MM: u64 = SPACING_MM * (VEHICLES / APPROACHES) as u64;
 /// The scene: the centre-lines (for positions and headings) and each vehicle's start and speed.
 pub struct Scene {
     paths: Vec<PathGeometry, MAX_PATHS>,
+    /// The vehicles' side of the keys: each vehicle's key is derived from these, as provisioning does.
+    keys: KeySet,
+    /// Sequence number of the last report sent (one counter for all: each vehicle's still increases).
+    sequence: u64,
 }
 
 impl Scene {
-    /// The scene on [`paper_paths`]. About 6 KiB: keep it in static storage.
-    pub fn paper() -> Self {
-        Self { paths: paper_paths() }
+    /// The scene on [`paper_paths`], its vehicles keyed from `keys`. About 6 KiB: keep it in static
+    /// storage.
+    pub fn paper(keys: KeySet) -> Self {
+        Self { paths: paper_paths(), keys, sequence: 0 }
     }
 
     /// The report of vehicle `k` at `now_ms`.
@@ -62,13 +69,16 @@ impl Scene {
         })
     }
 
-    /// Writes every vehicle's report at `now_ms` into `link`, one COBS frame each.
-    pub fn transmit<L: Write>(&self, link: &mut L, now_ms: u64) -> Result<(), L::Error> {
-        let mut frame = [0u8; MAX_COBS_FRAME_LEN];
+    /// Writes every vehicle's report at `now_ms` into `link`, one authenticated COBS frame each.
+    pub fn transmit<L: Write>(&mut self, link: &mut L, now_ms: u64) -> Result<(), L::Error> {
+        let mut buf = [0u8; MAX_COBS_FRAME_LEN];
         for k in 0..VEHICLES {
             let Some(report) = self.report(k, now_ms) else { continue };
+            self.sequence += 1;
+            let frame = Frame::new(Sender::Vehicle(report.vehicle_id), self.sequence, Message::Report(report));
+            let key = self.keys.vehicle_key(report.vehicle_id);
             // A report always fits MAX_COBS_FRAME_LEN; a failure would only drop this one frame.
-            if let Ok(bytes) = encode_cobs_frame(&Message::Report(report), &mut frame) {
+            if let Ok(bytes) = encode_cobs_frame(&frame, Some(&key), &mut buf) {
                 link.write_all(bytes)?;
             }
         }

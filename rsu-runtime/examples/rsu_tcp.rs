@@ -1,19 +1,25 @@
 //! The RSU loop on a std host over a TCP socket, with simulated vehicles on the other end.
 //!
-//! `cargo run -p rsu-runtime --features std --example rsu_tcp [-- SECONDS]`
+//! `cargo run -p rsu-runtime --features std --example rsu_tcp [-- SECONDS [KEY_FILE]]`
 //!
 //! The RSU side is exactly the firmware's: `Rsu::run` over an embedded-io link, an embedded-hal delay and a
 //! clock. The vehicle side drives a handful of cars along the paper map's paths, reports every 100 ms as
-//! COBS-framed postcard frames, follows acceleration advisories and keeps its speed on "use local planning".
+//! authenticated COBS-framed postcard frames (each car holds only its own derived key), checks each
+//! advisory's tag, follows acceleration advisories and keeps its speed on "use local planning".
+//!
+//! Keys: `KEY_FILE` holds 64 bytes (master key, operator key; `head -c 64 /dev/urandom > rsu.keys`); without
+//! it a fresh random key set is made for the run. No key is in the source.
 
 use std::io::{Read as _, Write as _};
 use std::net::{TcpListener, TcpStream};
 use std::time::{Duration, Instant};
 
+use rsu_runtime::auth::{Key, KeySet};
 use rsu_runtime::graph::{E_MAX, N_MAX};
 use rsu_runtime::map::{IntersectionMap, paper_paths};
 use rsu_runtime::message::{
-    AdvisoryKind, FrameAccumulator, MAX_COBS_FRAME_LEN, Message, Powertrain, VehicleReport, encode_cobs_frame,
+    AdvisoryKind, Frame, FrameAccumulator, MAX_COBS_FRAME_LEN, Message, Powertrain, Sender, VehicleReport,
+    encode_cobs_frame,
 };
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
 use rsu_runtime::rsu::{Clock, Rsu, RsuConfig};
@@ -75,10 +81,12 @@ struct Car {
     speed_mps: f32,
     accel_mps2: f32,
     powertrain: Powertrain,
+    key: Key,
+    sequence: u64,
 }
 
 /// The vehicles' side: report, read advice, move.
-fn vehicles(mut stream: TcpStream, ticks: u64) -> std::io::Result<(u64, u64)> {
+fn vehicles(mut stream: TcpStream, ticks: u64, keys: KeySet, start: Instant) -> std::io::Result<(u64, u64)> {
     let paths = paper_paths();
     let mut cars: Vec<Car> = (0..8u32)
         .map(|i| Car {
@@ -88,14 +96,15 @@ fn vehicles(mut stream: TcpStream, ticks: u64) -> std::io::Result<(u64, u64)> {
             speed_mps: 10.0,
             accel_mps2: 0.0,
             powertrain: if i.is_multiple_of(2) { Powertrain::Petrol } else { Powertrain::Electric },
+            key: keys.vehicle_key(i + 1),
+            sequence: 0,
         })
         .collect();
     stream.set_read_timeout(Some(Duration::from_millis(20)))?;
     let mut accumulator = FrameAccumulator::<MAX_COBS_FRAME_LEN>::new();
     let (mut advised, mut local) = (0u64, 0u64);
-    let start = Instant::now();
     for tick in 0..ticks {
-        for car in &cars {
+        for car in &mut cars {
             let (xy, heading) = paths[car.path as usize].pose_at(car.s_m);
             let report = VehicleReport {
                 vehicle_id: car.id,
@@ -110,7 +119,9 @@ fn vehicles(mut stream: TcpStream, ticks: u64) -> std::io::Result<(u64, u64)> {
                 powertrain: car.powertrain,
             };
             let mut buf = [0u8; MAX_COBS_FRAME_LEN];
-            if let Ok(frame) = encode_cobs_frame(&Message::Report(report), &mut buf) {
+            car.sequence += 1;
+            let frame = Frame::new(Sender::Vehicle(car.id), car.sequence, Message::Report(report));
+            if let Ok(frame) = encode_cobs_frame(&frame, Some(&car.key), &mut buf) {
                 stream.write_all(frame)?;
             }
         }
@@ -121,8 +132,11 @@ fn vehicles(mut stream: TcpStream, ticks: u64) -> std::io::Result<(u64, u64)> {
                 break;
             }
             accumulator.feed(&buf[..n], |m| {
-                if let Ok(Message::Advisory(a)) = m
+                // A car follows only advice tagged with its own key.
+                if let Ok(d) = m
+                    && let Message::Advisory(a) = d.frame.message
                     && let Some(car) = cars.iter_mut().find(|c| c.id == a.vehicle_id)
+                    && d.verify(&car.key)
                 {
                     match a.kind {
                         AdvisoryKind::Accelerate { accel_mps2, .. } => {
@@ -159,27 +173,53 @@ fn vehicles(mut stream: TcpStream, ticks: u64) -> std::io::Result<(u64, u64)> {
 
 fn main() -> std::io::Result<()> {
     let seconds: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(3);
+    let keys = match std::env::args().nth(2) {
+        Some(path) => KeySet::from_bytes(&std::fs::read(&path)?)
+            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{path}: {e}")))?,
+        None => KeySet::derive(&random_secret()),
+    };
     let ticks = seconds * 10;
+    // One time base for cars and RSU, as GNSS time gives them in the field (reports are checked for freshness).
+    let start = Instant::now();
+    let car_keys = keys.clone();
     let listener = TcpListener::bind("127.0.0.1:0")?;
     let address = listener.local_addr()?;
     println!("RSU listening on {address}, running {ticks} ticks");
-    let client = std::thread::spawn(move || vehicles(TcpStream::connect(address)?, ticks));
+    let client = std::thread::spawn(move || vehicles(TcpStream::connect(address)?, ticks, car_keys, start));
     let (stream, _) = listener.accept()?;
     stream.set_nodelay(true)?;
     let map = IntersectionMap::paper();
     let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
     let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64>> =
-        Box::new(Rsu::new(&map, actor, RsuConfig::default(), &[0.2, 0.5, 0.8]));
+        Box::new(Rsu::new(&map, actor, RsuConfig::default(), &[0.2, 0.5, 0.8], keys));
     let mut link = TcpLink(stream);
-    rsu.run(&mut link, &mut StdDelay, &mut StdClock(Instant::now()), Some(ticks))
+    rsu.run(&mut link, &mut StdDelay, &mut StdClock(start), Some(ticks))
         .map_err(|rsu_runtime::rsu::RsuError::Link(e)| e)?;
     let (advised, local) = client.join().map_err(|_| std::io::Error::other("vehicle thread panicked"))??;
     let stats = rsu.stats();
     println!(
-        "RSU: {} ticks, {} reports, {} advisories, {} local-planning; vehicles received {advised} advisories, {local} local-planning",
-        stats.ticks, stats.reports, stats.advised, stats.local_planning
+        "RSU: {} ticks, {} reports, {} advisories, {} local-planning, {} frames refused as unauthenticated, \
+         tampered, wrong-key or replayed; vehicles received {advised} advisories, {local} local-planning",
+        stats.ticks,
+        stats.reports,
+        stats.advised,
+        stats.local_planning,
+        stats.rejected_unauthenticated + stats.rejected_tampered + stats.rejected_wrong_key + stats.rejected_replayed
     );
     Ok(())
+}
+
+/// 32 bytes from the standard library's per-process random hasher keys (seeded by the OS): enough for a
+/// demo's key set without a `rand` dependency.
+fn random_secret() -> [u8; 32] {
+    use std::hash::{BuildHasher, Hasher};
+    let mut secret = [0u8; 32];
+    for (i, chunk) in secret.chunks_mut(8).enumerate() {
+        let mut hasher = std::collections::hash_map::RandomState::new().build_hasher();
+        hasher.write_usize(i);
+        chunk.copy_from_slice(&hasher.finish().to_le_bytes());
+    }
+    secret
 }
 
 fn map_length(path: &rsu_runtime::map::PathGeometry) -> f32 {

@@ -6,7 +6,8 @@
 //!
 //! | module | what |
 //! |---|---|
-//! | [`message`] | V2X wire messages (serde + postcard, COBS framing), typed decode errors |
+//! | [`message`] | V2X wire messages (serde + postcard, COBS framing, wire version 2 with sender, sequence and tag), typed decode errors |
+//! | [`auth`] | HMAC-SHA256 frame tags, per-vehicle keys derived from a master key, the operator key |
 //! | [`map`] | the intersection: movements, junction entry/exit, conflict points |
 //! | [`graph`] | the typed vehicle graph: nodes `[s, v, ã, k]`, 8 relations, edge features `[1/d, χ/π]` |
 //! | [`tensor`] | the dense tensor contract of the exported ONNX model (`onnx/README.md`) |
@@ -27,6 +28,7 @@
 #[cfg(target_endian = "big")]
 compile_error!("the wire and weight formats are little-endian; big-endian targets are not supported");
 
+pub mod auth;
 pub mod graph;
 pub mod map;
 pub mod message;

@@ -1,8 +1,26 @@
-//! V2X wire messages: typed, versioned, postcard-encoded, COBS-framed on byte links.
+//! V2X wire messages: typed, versioned, authenticated, postcard-encoded, COBS-framed on byte links.
 //!
-//! The wire layer is kept apart from the logic (as smoltcp does): [`Frame`] is what crosses the radio, and
-//! [`decode_frame`] turns bytes into a validated [`Message`] or a typed [`DecodeError`]. Nothing in here
-//! allocates; encoding writes into a caller buffer.
+//! The wire layer is kept apart from the logic (as smoltcp does): a frame is what crosses the radio, and
+//! [`decode_frame`] turns bytes into a validated [`Decoded`] frame or a typed [`DecodeError`]. Whether the
+//! frame is authentic, authorised and fresh is the receiver's decision ([`crate::rsu::Rsu::accept`]), made
+//! with [`Decoded::verify`]. Nothing in here allocates; encoding writes into a caller buffer.
+//!
+//! # Wire format, version 2
+//!
+//! A frame, before COBS stuffing, is the postcard encoding of a [`Frame`] followed by a raw 16-byte tag:
+//!
+//! | field | encoding | |
+//! |---|---|---|
+//! | `version` | `u8`, one raw byte | `2` ([`WIRE_VERSION`]); read first, so another layout gives [`DecodeError::Version`] |
+//! | `sender` | varint variant (0 vehicle, 1 operator, 2 RSU), then the vehicle id as a varint | whose key made the tag |
+//! | `sequence` | varint `u64` | per sender, strictly increasing: replay protection |
+//! | `message` | varint variant (0 report, 1 advisory, 2 operator command), then the payload | |
+//! | tag | 16 raw bytes | HMAC-SHA256 under the sender's key of every byte before it, truncated to 128 bits ([`crate::auth`]) |
+//!
+//! So the tag covers version, sender, sequence, message kind and payload. An all-zero tag means "not
+//! authenticated" (a sender without keys) and is refused as such. Advisories are tagged by the RSU with the
+//! addressed vehicle's key, so each vehicle can check the advice meant for it. Version 1 had no sender,
+//! sequence or tag.
 //!
 //! Coordinates are in the intersection frame: metres, origin at the junction centre, x east, y north.
 //! Headings are mathematical: radians from +x, counter-clockwise (SUMO's navigational degrees are converted
@@ -11,11 +29,13 @@
 use postcard::experimental::max_size::MaxSize;
 use serde::{Deserialize, Serialize};
 
-/// Version of the wire format. A frame of another version is rejected with [`DecodeError::Version`].
-pub const WIRE_VERSION: u8 = 1;
+use crate::auth::{self, Key, TAG_LEN, Tag};
 
-/// Largest encoded frame, before COBS stuffing.
-pub const MAX_FRAME_LEN: usize = Frame::POSTCARD_MAX_SIZE;
+/// Version of the wire format. A frame of another version is rejected with [`DecodeError::Version`].
+pub const WIRE_VERSION: u8 = 2;
+
+/// Largest encoded frame (postcard [`Frame`] and tag), before COBS stuffing.
+pub const MAX_FRAME_LEN: usize = Frame::POSTCARD_MAX_SIZE + TAG_LEN;
 
 /// Largest COBS-stuffed frame including its 0x00 delimiter.
 pub const MAX_COBS_FRAME_LEN: usize = MAX_FRAME_LEN + MAX_FRAME_LEN / 254 + 2;
@@ -121,13 +141,58 @@ pub enum Message {
     Operator(OperatorCommand),
 }
 
-/// The versioned envelope.
+/// Who made a frame's tag, and so whose key checks it.
+#[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Sender {
+    /// A vehicle, under its own key `k_id`; it may send only reports about itself.
+    Vehicle(u32),
+    /// The traffic operator, under the operator key; the only sender of operator commands.
+    Operator,
+    /// An RSU, sending advisories, each under the addressed vehicle's key.
+    Rsu,
+}
+
+/// The signed part of a frame: everything the tag covers.
 #[derive(Serialize, Deserialize, MaxSize, Clone, Copy, Debug, PartialEq)]
 pub struct Frame {
-    /// Always [`WIRE_VERSION`] when sent by this crate.
+    /// Always [`WIRE_VERSION`] when made by [`Frame::new`].
     pub version: u8,
+    /// Whose key made the tag.
+    pub sender: Sender,
+    /// Sender's sequence number, strictly increasing per sender.
+    pub sequence: u64,
     /// The payload.
     pub message: Message,
+}
+
+impl Frame {
+    /// A frame of the current wire version.
+    pub const fn new(sender: Sender, sequence: u64, message: Message) -> Self {
+        Self { version: WIRE_VERSION, sender, sequence, message }
+    }
+}
+
+/// A frame that decoded and whose fields are valid; not yet authenticated.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Decoded<'a> {
+    /// The signed part.
+    pub frame: Frame,
+    /// The tag that came with it.
+    pub tag: Tag,
+    /// The bytes the tag covers.
+    signed: &'a [u8],
+}
+
+impl Decoded<'_> {
+    /// An all-zero tag: the sender did not authenticate the frame.
+    pub fn is_untagged(&self) -> bool {
+        self.tag.iter().all(|&b| b == 0)
+    }
+
+    /// Whether the tag is right for the frame's bytes under `key` (constant-time comparison).
+    pub fn verify(&self, key: &Key) -> bool {
+        auth::verify(key, self.signed, &self.tag)
+    }
 }
 
 /// A field of a message that failed validation.
@@ -231,25 +296,29 @@ impl Message {
     }
 }
 
-/// Decodes one un-stuffed frame (postcard bytes) and validates it.
-pub fn decode_frame(bytes: &[u8]) -> Result<Message, DecodeError> {
+/// Decodes one un-stuffed frame (postcard bytes and tag) and validates its fields.
+pub fn decode_frame(bytes: &[u8]) -> Result<Decoded<'_>, DecodeError> {
     // The version is the first byte (a u8 is one raw byte in postcard); checking it first gives a
-    // version error rather than "malformed" for frames of a future layout.
+    // version error rather than "malformed" for frames of another layout.
     match bytes.first() {
         None => return Err(DecodeError::Malformed),
         Some(&version) if version != WIRE_VERSION => return Err(DecodeError::Version { found: version }),
         Some(_) => {}
     }
-    let (frame, rest): (Frame, &[u8]) = postcard::take_from_bytes(bytes).map_err(|_| DecodeError::Malformed)?;
+    let Some(split) = bytes.len().checked_sub(TAG_LEN) else { return Err(DecodeError::Malformed) };
+    let (signed, tag_bytes) = bytes.split_at(split);
+    let (frame, rest): (Frame, &[u8]) = postcard::take_from_bytes(signed).map_err(|_| DecodeError::Malformed)?;
     if !rest.is_empty() {
         return Err(DecodeError::Malformed);
     }
     frame.message.validate().map_err(DecodeError::InvalidField)?;
-    Ok(frame.message)
+    let mut tag = [0u8; TAG_LEN];
+    tag.copy_from_slice(tag_bytes);
+    Ok(Decoded { frame, tag, signed })
 }
 
 /// Decodes one COBS-stuffed frame in place (with or without its trailing 0x00).
-pub fn decode_cobs_frame(stuffed: &mut [u8]) -> Result<Message, DecodeError> {
+pub fn decode_cobs_frame(stuffed: &mut [u8]) -> Result<Decoded<'_>, DecodeError> {
     if stuffed.len() > MAX_COBS_FRAME_LEN {
         return Err(DecodeError::TooLong);
     }
@@ -257,10 +326,20 @@ pub fn decode_cobs_frame(stuffed: &mut [u8]) -> Result<Message, DecodeError> {
     decode_frame(&stuffed[..len])
 }
 
-/// Encodes `message` as a COBS frame terminated by 0x00 into `buf`, returning the used part.
-pub fn encode_cobs_frame<'a>(message: &Message, buf: &'a mut [u8]) -> Result<&'a mut [u8], EncodeError> {
-    let frame = Frame { version: WIRE_VERSION, message: *message };
-    postcard::to_slice_cobs(&frame, buf).map_err(|_| EncodeError::BufferTooSmall)
+/// Encodes `frame` and its tag under `key` as a COBS frame terminated by 0x00 into `buf`, returning the
+/// used part. With no key the tag is all zeros: such a frame is refused by an RSU as unauthenticated (for
+/// tests and for measuring what an unkeyed sender gets).
+pub fn encode_cobs_frame<'a>(frame: &Frame, key: Option<&Key>, buf: &'a mut [u8]) -> Result<&'a mut [u8], EncodeError> {
+    let mut raw = [0u8; MAX_FRAME_LEN];
+    let n =
+        postcard::to_slice(frame, &mut raw[..Frame::POSTCARD_MAX_SIZE]).map_err(|_| EncodeError::BufferTooSmall)?.len();
+    let tag = key.map_or([0u8; TAG_LEN], |k| auth::tag(k, &raw[..n]));
+    // In bounds: n ≤ Frame::POSTCARD_MAX_SIZE = MAX_FRAME_LEN − TAG_LEN.
+    raw[n..n + TAG_LEN].copy_from_slice(&tag);
+    let len = cobs::try_encode(&raw[..n + TAG_LEN], buf).map_err(|_| EncodeError::BufferTooSmall)?;
+    let Some(delimiter) = buf.get_mut(len) else { return Err(EncodeError::BufferTooSmall) };
+    *delimiter = 0;
+    Ok(&mut buf[..=len])
 }
 
 /// Encoding failed.
@@ -294,7 +373,7 @@ impl<const B: usize> FrameAccumulator<B> {
     }
 
     /// Feeds bytes; calls `on_frame` with each complete frame's decode result.
-    pub fn feed(&mut self, mut bytes: &[u8], mut on_frame: impl FnMut(Result<Message, DecodeError>)) {
+    pub fn feed(&mut self, mut bytes: &[u8], mut on_frame: impl FnMut(Result<Decoded<'_>, DecodeError>)) {
         while let Some((&byte, rest)) = bytes.split_first() {
             bytes = rest;
             if byte == 0 {
@@ -340,6 +419,7 @@ pub fn wrap_angle(angle: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::auth::KeySet;
 
     fn report() -> VehicleReport {
         VehicleReport {
@@ -356,71 +436,144 @@ mod tests {
         }
     }
 
+    fn keys() -> KeySet {
+        KeySet::derive(b"message tests")
+    }
+
+    /// The un-stuffed bytes of `frame` with its tag under `key`.
+    fn raw(frame: &Frame, key: Option<&Key>, out: &mut [u8; MAX_FRAME_LEN]) -> usize {
+        let mut stuffed = [0u8; MAX_COBS_FRAME_LEN];
+        let enc = encode_cobs_frame(frame, key, &mut stuffed).unwrap();
+        let n = enc.len();
+        let len = cobs::decode_in_place(&mut enc[..n - 1]).unwrap();
+        out[..len].copy_from_slice(&stuffed[..len]);
+        len
+    }
+
     #[test]
-    fn report_round_trips_through_cobs() {
+    fn report_round_trips_through_cobs_and_verifies() {
+        let keys = keys();
+        let key = keys.vehicle_key(7);
         let mut buf = [0u8; MAX_COBS_FRAME_LEN];
-        let msg = Message::Report(report());
-        let encoded = encode_cobs_frame(&msg, &mut buf).unwrap();
+        let frame = Frame::new(Sender::Vehicle(7), 42, Message::Report(report()));
+        let encoded = encode_cobs_frame(&frame, Some(&key), &mut buf).unwrap();
         assert_eq!(*encoded.last().unwrap(), 0);
         assert!(!encoded[..encoded.len() - 1].contains(&0));
+        assert!(encoded.len() <= MAX_COBS_FRAME_LEN);
         let mut copy = [0u8; MAX_COBS_FRAME_LEN];
         copy[..encoded.len()].copy_from_slice(encoded);
-        assert_eq!(decode_cobs_frame(&mut copy[..encoded.len()]).unwrap(), msg);
+        let decoded = decode_cobs_frame(&mut copy[..encoded.len()]).unwrap();
+        assert_eq!(decoded.frame, frame);
+        assert!(!decoded.is_untagged());
+        assert!(decoded.verify(&key));
+        assert!(!decoded.verify(&keys.vehicle_key(8)));
+        assert!(!decoded.verify(keys.operator_key()));
+    }
+
+    #[test]
+    fn the_tag_covers_every_byte() {
+        let keys = keys();
+        let key = keys.vehicle_key(7);
+        let mut bytes = [0u8; MAX_FRAME_LEN];
+        let n = raw(&Frame::new(Sender::Vehicle(7), 300, Message::Report(report())), Some(&key), &mut bytes);
+        for i in 0..n {
+            for bit in 0..8 {
+                let mut flipped = bytes;
+                flipped[i] ^= 1 << bit;
+                // Either the frame no longer decodes, or it decodes and fails verification.
+                if let Ok(d) = decode_frame(&flipped[..n]) {
+                    assert!(!d.verify(&key), "byte {i} bit {bit} not covered");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn unkeyed_frames_have_a_zero_tag() {
+        let mut bytes = [0u8; MAX_FRAME_LEN];
+        let n =
+            raw(&Frame::new(Sender::Operator, 1, Message::Operator(OperatorCommand::SetOmega(0.3))), None, &mut bytes);
+        let d = decode_frame(&bytes[..n]).unwrap();
+        assert!(d.is_untagged());
+        assert!(!d.verify(keys().operator_key()));
     }
 
     #[test]
     fn wrong_version_is_a_typed_error() {
-        let frame = Frame { version: 9, message: Message::Operator(OperatorCommand::SelectPolicy(1)) };
-        let mut buf = [0u8; 64];
-        let bytes = postcard::to_slice(&frame, &mut buf).unwrap();
-        assert_eq!(decode_frame(bytes), Err(DecodeError::Version { found: 9 }));
+        let frame = Frame {
+            version: 9,
+            ..Frame::new(Sender::Operator, 1, Message::Operator(OperatorCommand::SelectPolicy(1)))
+        };
+        let mut bytes = [0u8; MAX_FRAME_LEN];
+        let n = raw(&frame, None, &mut bytes);
+        assert_eq!(decode_frame(&bytes[..n]), Err(DecodeError::Version { found: 9 }));
+        // A version-1 frame (version byte, then the message, no sender, sequence or tag).
+        assert_eq!(decode_frame(&[1, 2, 1, 1]), Err(DecodeError::Version { found: 1 }));
     }
 
     #[test]
     fn truncated_and_trailing_bytes_are_malformed() {
-        let frame = Frame { version: WIRE_VERSION, message: Message::Report(report()) };
-        let mut buf = [0u8; 128];
-        let bytes = postcard::to_slice(&frame, &mut buf).unwrap();
-        let n = bytes.len();
+        let key = keys().vehicle_key(7);
+        let mut bytes = [0u8; MAX_FRAME_LEN];
+        let n = raw(&Frame::new(Sender::Vehicle(7), 1, Message::Report(report())), Some(&key), &mut bytes);
         for cut in 0..n {
-            assert!(decode_frame(&bytes[..cut]).is_err(), "cut at {cut}");
+            // A cut frame may still parse when the cut eats only tag bytes; then the tag cannot verify.
+            if let Ok(d) = decode_frame(&bytes[..cut]) {
+                assert!(!d.verify(&key), "cut at {cut}");
+            }
         }
-        let mut longer = [0u8; 129];
-        longer[..n].copy_from_slice(&buf[..n]);
-        assert_eq!(decode_frame(&longer[..n + 1]), Err(DecodeError::Malformed));
+        let mut longer = [0u8; MAX_FRAME_LEN + 1];
+        longer[..n].copy_from_slice(&bytes[..n]);
+        assert!(decode_frame(&longer[..n + 1]).is_err() || !decode_frame(&longer[..n + 1]).unwrap().verify(&key));
+        assert_eq!(decode_frame(&[]), Err(DecodeError::Malformed));
+        assert_eq!(decode_frame(&[WIRE_VERSION; TAG_LEN]), Err(DecodeError::Malformed));
     }
 
     #[test]
     fn invalid_fields_are_named() {
         type Mutation = fn(&mut VehicleReport);
-        let cases: [(Mutation, Field); 5] = [
+        let cases: [(Mutation, Field); 9] = [
             (|r| r.speed_mps = f32::NAN, Field::Speed),
             (|r| r.speed_mps = -1.0, Field::Speed),
+            (|r| r.speed_mps = 51.0, Field::Speed),
             (|r| r.position_m = f32::INFINITY, Field::Position),
+            (|r| r.position_m = -1e4, Field::Position),
             (|r| r.x_m = 1e9, Field::Coordinates),
+            (|r| r.y_m = f32::NAN, Field::Coordinates),
+            (|r| r.heading_rad = f32::INFINITY, Field::Heading),
             (|r| r.accel_mps2 = f32::NEG_INFINITY, Field::Acceleration),
         ];
+        let key = keys().vehicle_key(7);
         for (mutate, field) in cases {
             let mut r = report();
             mutate(&mut r);
-            let frame = Frame { version: WIRE_VERSION, message: Message::Report(r) };
-            let mut buf = [0u8; 128];
-            let bytes = postcard::to_slice(&frame, &mut buf).unwrap();
-            assert_eq!(decode_frame(bytes), Err(DecodeError::InvalidField(field)));
+            let mut bytes = [0u8; MAX_FRAME_LEN];
+            let n = raw(&Frame::new(Sender::Vehicle(7), 1, Message::Report(r)), Some(&key), &mut bytes);
+            assert_eq!(decode_frame(&bytes[..n]), Err(DecodeError::InvalidField(field)));
         }
-        let omega = Frame { version: WIRE_VERSION, message: Message::Operator(OperatorCommand::SetOmega(1.5)) };
-        let mut buf = [0u8; 32];
-        let bytes = postcard::to_slice(&omega, &mut buf).unwrap();
-        assert_eq!(decode_frame(bytes), Err(DecodeError::InvalidField(Field::Omega)));
+        for omega in [1.5, -0.1, f32::NAN] {
+            let mut bytes = [0u8; MAX_FRAME_LEN];
+            let frame = Frame::new(Sender::Operator, 1, Message::Operator(OperatorCommand::SetOmega(omega)));
+            let n = raw(&frame, None, &mut bytes);
+            assert_eq!(decode_frame(&bytes[..n]), Err(DecodeError::InvalidField(Field::Omega)));
+        }
     }
 
     #[test]
     fn accumulator_splits_frames_and_survives_garbage() {
+        let keys = keys();
         let mut stream = [0u8; 3 * MAX_COBS_FRAME_LEN + 8];
         let mut at = 0;
-        for msg in [Message::Report(report()), Message::Operator(OperatorCommand::SetOmega(0.25))] {
+        let frames = [
+            (Frame::new(Sender::Vehicle(7), 1, Message::Report(report())), keys.vehicle_key(7)),
+            (
+                Frame::new(Sender::Operator, 1, Message::Operator(OperatorCommand::SetOmega(0.25))),
+                keys.operator_key().clone(),
+            ),
+        ];
+        for (frame, key) in &frames {
             let mut buf = [0u8; MAX_COBS_FRAME_LEN];
-            let enc = encode_cobs_frame(&msg, &mut buf).unwrap();
+            let enc = encode_cobs_frame(frame, Some(key), &mut buf).unwrap();
             stream[at..at + enc.len()].copy_from_slice(enc);
             at += enc.len();
         }
@@ -431,7 +584,14 @@ mod tests {
         let mut ok = 0;
         let mut err = 0;
         for chunk in stream[..at].chunks(3) {
-            acc.feed(chunk, |r| if r.is_ok() { ok += 1 } else { err += 1 });
+            acc.feed(chunk, |r| match r {
+                Ok(d) => {
+                    let (_, key) = &frames[ok];
+                    assert!(d.verify(key));
+                    ok += 1
+                }
+                Err(_) => err += 1,
+            });
         }
         assert_eq!((ok, err), (2, 1));
     }
@@ -443,11 +603,11 @@ mod tests {
         let mut n = 0;
         let long = [0x55u8; 40];
         acc.feed(&long, |r| {
-            results[n] = Some(r);
+            results[n] = Some(r.map(|d| d.frame));
             n += 1
         });
         acc.feed(&[0], |r| {
-            results[n] = Some(r);
+            results[n] = Some(r.map(|d| d.frame));
             n += 1
         });
         assert_eq!(n, 1);

@@ -1,24 +1,52 @@
 //! The RSU loop: one tick per 100 ms over an embedded-io byte link. Read framed reports and operator
-//! commands, keep the latest report per vehicle, build the graph, infer, shield, write advisories.
+//! commands, authenticate them, keep the latest plausible report per vehicle, build the graph, infer,
+//! shield, write authenticated advisories.
 //!
 //! Time comes from a [`Clock`] (embedded-hal 1.0 has none) and waiting from an embedded-hal
 //! [`DelayNs`]. All state has fixed capacity: `N` controlled vehicles, `E` edges, `T` tracked vehicles.
+//!
+//! # What a frame must pass
+//!
+//! [`Rsu::accept`] refuses a frame with a typed [`Rejection`], counted in [`RsuStats`], and keeps serving
+//! every other vehicle. In order: it decodes with valid fields ([`DecodeError`]); it is not an advisory (an
+//! echo or another RSU's); its tag is not all zeros (unauthenticated) and verifies under the key of the
+//! sender it names (else tampered); that sender may send it (only vehicle `v` reports about `v`, only the
+//! operator commands: else wrong key); a report's timestamp is within `max_report_age_ms` behind and
+//! `max_clock_skew_ms` ahead of the RSU's clock (not fresh); its sequence number is above the sender's last
+//! (replayed); the table has room for a new sender (table full); its path is known, its position lies on the
+//! path and its coordinates on the map (implausible); its timestamp does not go back and its position did not
+//! jump further than `max_speed_mps · Δt + jump_margin_m` since the vehicle's last report.
+//!
+//! Replays are caught with bounded state because freshness bounds them: a sender's last sequence number is
+//! kept for `max_report_age_ms + max_clock_skew_ms` after its last frame, and a replay of anything older is
+//! not fresh. (Vehicles and RSU share a time base, GNSS time in the field, as IEEE 1609.2's freshness
+//! checks assume.) Operator commands carry no timestamp: the operator's sequence number is kept for the
+//! RSU's lifetime.
+//!
+//! Two reports of one vehicle in one tick: the later one (higher sequence) wins, the earlier is counted as
+//! superseded; a verbatim duplicate is a replay.
 
 use embedded_hal::delay::DelayNs;
 use embedded_io::{Read, ReadReady, Write};
 use heapless::Vec;
 
+use crate::auth::KeySet;
 use crate::graph::{Graph, GraphError, Vehicle, select_nearest};
 use crate::map::IntersectionMap;
 use crate::message::{
-    Advisory, AdvisoryKind, DecodeError, FrameAccumulator, LocalPlanningReason, MAX_COBS_FRAME_LEN, Message,
-    OperatorCommand, VehicleReport, encode_cobs_frame,
+    Advisory, AdvisoryKind, DecodeError, Decoded, Field, Frame, FrameAccumulator, LocalPlanningReason,
+    MAX_COBS_FRAME_LEN, MAX_SPEED_MPS, Message, OperatorCommand, Sender, VehicleReport, encode_cobs_frame,
 };
 use crate::model::Policy;
 use crate::shield::{Shield, ShieldConfig, Verdict};
 
 /// Most ω presets (deployable Pareto policies) an RSU holds.
 pub const MAX_POLICIES: usize = 16;
+
+/// How far a reported position may lie before the path's start or beyond its end, m (positioning noise).
+pub const PATH_MARGIN_M: f32 = 10.0;
+/// How far outside the map a reported coordinate may lie, m: the map spans ± its longest path.
+pub const MAP_MARGIN_M: f32 = 50.0;
 
 /// A monotonic millisecond clock.
 pub trait Clock {
@@ -42,6 +70,15 @@ pub struct RsuConfig {
     /// Run the safety shield. Off only for measuring what the policy alone does (`--shield off`):
     /// accelerations are then just clamped, and NaN or infinite outputs still become local planning.
     pub shield: bool,
+    /// A report stamped more than this before the RSU's clock is refused, ms. Bounds how long a sender's
+    /// sequence number must be remembered to catch every replay.
+    pub max_report_age_ms: u64,
+    /// How far ahead of the RSU's clock a report may be stamped, ms (clock skew of the senders).
+    pub max_clock_skew_ms: u64,
+    /// Fastest plausible vehicle, m/s, for the position-jump check.
+    pub max_speed_mps: f32,
+    /// Positioning noise allowed on top of `max_speed_mps · Δt` in the position-jump check, m.
+    pub jump_margin_m: f32,
 }
 
 impl Default for RsuConfig {
@@ -53,39 +90,112 @@ impl Default for RsuConfig {
             max_read_per_tick: 16 * 1024,
             omega: 0.5,
             shield: true,
+            max_report_age_ms: 1000,
+            max_clock_skew_ms: 200,
+            max_speed_mps: MAX_SPEED_MPS,
+            jump_margin_m: 5.0,
         }
     }
 }
 
-/// Counters of everything the RSU did or refused.
+/// Counters of everything the RSU did or refused. Each [`Rejection`] has its own counter.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct RsuStats {
     /// Ticks run.
     pub ticks: u64,
     /// Vehicle reports accepted.
     pub reports: u64,
-    /// Frames rejected by the decoder.
+    /// Frames rejected by the decoder (all [`DecodeError`]s, the two below included), and advisories
+    /// received (echoes of our own, or another RSU's).
     pub rejected_frames: u64,
+    /// Of `rejected_frames`: frames of another wire version.
+    pub rejected_version: u64,
+    /// Of `rejected_frames`: frames with a NaN, infinite or out-of-range field.
+    pub rejected_invalid_field: u64,
+    /// Frames with an all-zero tag.
+    pub rejected_unauthenticated: u64,
+    /// Frames whose tag does not verify under the named sender's key (altered, or forged).
+    pub rejected_tampered: u64,
+    /// Authentic frames their sender may not send: a report about another vehicle, a command not under
+    /// the operator key.
+    pub rejected_wrong_key: u64,
+    /// Authentic frames with a sequence number not above the sender's last.
+    pub rejected_replayed: u64,
+    /// Reports stamped too far in the past or the future.
+    pub rejected_not_fresh: u64,
     /// Reports on a path the map lacks.
     pub rejected_unknown_path: u64,
-    /// Reports refused because the tracking table was full.
+    /// Reports placed off their path or off the map.
+    pub rejected_implausible: u64,
+    /// Reports stamped earlier than the vehicle's last.
+    pub rejected_time_backwards: u64,
+    /// Reports further from the vehicle's last than it could have driven.
+    pub rejected_jump: u64,
+    /// Reports from a new vehicle refused because the tracking table was full.
     pub rejected_table_full: u64,
+    /// Accepted reports that replaced one of the same vehicle received in the same tick.
+    pub superseded: u64,
     /// Operator commands applied.
     pub operator_commands: u64,
     /// Operator commands refused (unknown policy index).
     pub rejected_operator: u64,
     /// Vehicles dropped for silence.
     pub stale_dropped: u64,
+    /// Local-planning advisories for vehicles beyond the `N` nearest the junction.
+    pub over_capacity: u64,
     /// Acceleration advisories sent.
     pub advised: u64,
     /// Local-planning advisories sent.
     pub local_planning: u64,
 }
 
+/// Why [`Rsu::accept`] refused a frame. Every variant is counted in [`RsuStats`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rejection {
+    /// The bytes did not decode, or a field is invalid.
+    Decode(DecodeError),
+    /// An advisory: the RSU sends those, it does not take them.
+    Echo,
+    /// All-zero tag.
+    Unauthenticated,
+    /// The tag does not verify under the named sender's key.
+    Tampered,
+    /// Authentic, but its sender may not send this message.
+    WrongKey,
+    /// Sequence number not above the sender's last.
+    Replayed,
+    /// Timestamp outside the freshness window.
+    NotFresh,
+    /// A new sender, and no room in the tracking table.
+    TableFull,
+    /// The report's path is not on the map.
+    UnknownPath,
+    /// Position off the path ([`Field::Position`]) or coordinates off the map ([`Field::Coordinates`]).
+    Implausible(Field),
+    /// Timestamp earlier than the vehicle's last.
+    TimeBackwards,
+    /// Position jumped further than the vehicle could drive.
+    Jump,
+    /// `SelectPolicy` with an index the RSU has no policy for.
+    UnknownPolicy,
+}
+
+/// The latest accepted report of a vehicle.
 #[derive(Clone, Copy, Debug)]
-struct Tracked {
+struct Track {
     report: VehicleReport,
     received_ms: u64,
+}
+
+/// What the RSU remembers of one vehicle: its replay state, and its track while it is not stale.
+#[derive(Clone, Copy, Debug)]
+struct Peer {
+    id: u32,
+    /// Highest sequence number accepted.
+    sequence: u64,
+    /// RSU time of the last authentic frame, ms.
+    last_ms: u64,
+    track: Option<Track>,
 }
 
 /// What one tick did.
@@ -109,35 +219,47 @@ pub enum RsuError<E> {
 /// The roadside unit.
 pub struct Rsu<'m, P, const N: usize, const E: usize, const T: usize> {
     map: &'m IntersectionMap,
+    /// Half-width of the square that holds the map's paths, plus [`MAP_MARGIN_M`].
+    extent_m: f32,
     policy: P,
     shield: Shield<N>,
     graph: Graph<N, E>,
     config: RsuConfig,
+    keys: KeySet,
     omega: f32,
     policies: Vec<f32, MAX_POLICIES>,
-    tracked: Vec<Tracked, T>,
+    peers: Vec<Peer, T>,
+    operator_sequence: Option<u64>,
+    /// Sequence number of the next advisory.
+    sequence: u64,
     accumulator: FrameAccumulator<MAX_COBS_FRAME_LEN>,
     stats: RsuStats,
 }
 
 impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m, P, N, E, T> {
-    /// An RSU for `map` running `policy`; `policies` are the ω presets operators may select by index.
-    pub fn new(map: &'m IntersectionMap, policy: P, config: RsuConfig, policies: &[f32]) -> Self {
+    /// An RSU for `map` running `policy`; `policies` are the ω presets operators may select by index;
+    /// `keys` authenticate vehicles and the operator (configuration, never compiled in).
+    pub fn new(map: &'m IntersectionMap, policy: P, config: RsuConfig, policies: &[f32], keys: KeySet) -> Self {
         let (a_min, a_max) = policy.bounds();
         let mut presets = Vec::new();
         for &w in policies.iter().filter(|w| (0.0..=1.0).contains(*w)).take(MAX_POLICIES) {
             let _ = presets.push(w);
         }
         let omega = if (0.0..=1.0).contains(&config.omega) { config.omega } else { 0.5 };
+        let longest = (0..map.path_count()).filter_map(|p| map.path(p as u8)).map(|p| p.length_m).fold(0.0, f32::max);
         Self {
             map,
+            extent_m: longest + MAP_MARGIN_M,
             policy,
             shield: Shield::new(ShieldConfig::new(map.speed_limit_mps(), a_min, a_max)),
             graph: Graph::new(),
             config,
+            keys,
             omega,
             policies: presets,
-            tracked: Vec::new(),
+            peers: Vec::new(),
+            operator_sequence: None,
+            sequence: 1,
             accumulator: FrameAccumulator::new(),
             stats: RsuStats::default(),
         }
@@ -158,43 +280,172 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
         &self.graph
     }
 
-    /// Handles one decoded message (or decode error).
-    pub fn accept(&mut self, message: Result<Message, DecodeError>, now_ms: u64) {
-        match message {
-            Err(_) => self.stats.rejected_frames += 1,
-            Ok(Message::Report(report)) => self.accept_report(report, now_ms),
-            Ok(Message::Operator(OperatorCommand::SetOmega(omega))) => {
-                self.omega = omega; // validated by the decoder
-                self.stats.operator_commands += 1;
-            }
-            Ok(Message::Operator(OperatorCommand::SelectPolicy(index))) => match self.policies.get(index as usize) {
-                Some(&omega) => {
-                    self.omega = omega;
-                    self.stats.operator_commands += 1;
+    /// Vehicles with a live track (reported within `stale_after_ms` as of the last check).
+    pub fn tracked(&self) -> usize {
+        self.peers.iter().filter(|p| p.track.is_some()).count()
+    }
+
+    /// Handles one decoded frame (or decode error) received at `now_ms`: authenticates it and applies it,
+    /// or refuses it with a counted [`Rejection`].
+    pub fn accept(&mut self, frame: Result<Decoded<'_>, DecodeError>, now_ms: u64) -> Result<(), Rejection> {
+        let result = self.apply(frame, now_ms);
+        if let Err(rejection) = result {
+            self.count(rejection);
+        }
+        result
+    }
+
+    fn count(&mut self, rejection: Rejection) {
+        let s = &mut self.stats;
+        let counter = match rejection {
+            Rejection::Decode(e) => {
+                match e {
+                    DecodeError::Version { .. } => s.rejected_version += 1,
+                    DecodeError::InvalidField(_) => s.rejected_invalid_field += 1,
+                    DecodeError::Malformed | DecodeError::Framing | DecodeError::TooLong => {}
                 }
-                None => self.stats.rejected_operator += 1,
+                &mut s.rejected_frames
+            }
+            Rejection::Echo => &mut s.rejected_frames,
+            Rejection::Unauthenticated => &mut s.rejected_unauthenticated,
+            Rejection::Tampered => &mut s.rejected_tampered,
+            Rejection::WrongKey => &mut s.rejected_wrong_key,
+            Rejection::Replayed => &mut s.rejected_replayed,
+            Rejection::NotFresh => &mut s.rejected_not_fresh,
+            Rejection::TableFull => &mut s.rejected_table_full,
+            Rejection::UnknownPath => &mut s.rejected_unknown_path,
+            Rejection::Implausible(_) => &mut s.rejected_implausible,
+            Rejection::TimeBackwards => &mut s.rejected_time_backwards,
+            Rejection::Jump => &mut s.rejected_jump,
+            Rejection::UnknownPolicy => &mut s.rejected_operator,
+        };
+        *counter += 1;
+    }
+
+    fn apply(&mut self, frame: Result<Decoded<'_>, DecodeError>, now_ms: u64) -> Result<(), Rejection> {
+        let decoded = frame.map_err(Rejection::Decode)?;
+        let Frame { sender, sequence, message, .. } = decoded.frame;
+        if let Message::Advisory(_) = message {
+            return Err(Rejection::Echo);
+        }
+        if decoded.is_untagged() {
+            return Err(Rejection::Unauthenticated);
+        }
+        match (sender, message) {
+            (Sender::Operator, Message::Operator(command)) => {
+                if !decoded.verify(self.keys.operator_key()) {
+                    return Err(Rejection::Tampered);
+                }
+                if self.operator_sequence.is_some_and(|last| sequence <= last) {
+                    return Err(Rejection::Replayed);
+                }
+                self.operator_sequence = Some(sequence);
+                self.apply_command(command)
+            }
+            (Sender::Vehicle(id), message) => {
+                if !decoded.verify(&self.keys.vehicle_key(id)) {
+                    return Err(Rejection::Tampered);
+                }
+                match message {
+                    Message::Report(report) if report.vehicle_id == id => self.accept_report(sequence, report, now_ms),
+                    _ => Err(Rejection::WrongKey),
+                }
+            }
+            (Sender::Operator, _) => {
+                if !decoded.verify(self.keys.operator_key()) {
+                    return Err(Rejection::Tampered);
+                }
+                Err(Rejection::WrongKey)
+            }
+            // RSUs send advisories only, and those were refused above.
+            (Sender::Rsu, _) => Err(Rejection::WrongKey),
+        }
+    }
+
+    fn apply_command(&mut self, command: OperatorCommand) -> Result<(), Rejection> {
+        match command {
+            OperatorCommand::SetOmega(omega) => self.omega = omega, // validated by the decoder
+            OperatorCommand::SelectPolicy(index) => match self.policies.get(index as usize) {
+                Some(&omega) => self.omega = omega,
+                None => return Err(Rejection::UnknownPolicy),
             },
-            // Advisories are what this RSU sends; one arriving is another RSU's or an echo.
-            Ok(Message::Advisory(_)) => self.stats.rejected_frames += 1,
         }
+        self.stats.operator_commands += 1;
+        Ok(())
     }
 
-    fn accept_report(&mut self, report: VehicleReport, now_ms: u64) {
-        if self.map.path(report.path).is_none() {
-            self.stats.rejected_unknown_path += 1;
-            return;
+    fn accept_report(&mut self, sequence: u64, report: VehicleReport, now_ms: u64) -> Result<(), Rejection> {
+        // Freshness first: a frame outside the window must take no table slot and move no sequence.
+        let config = self.config;
+        if report.timestamp_ms.saturating_add(config.max_report_age_ms) < now_ms
+            || report.timestamp_ms > now_ms.saturating_add(config.max_clock_skew_ms)
+        {
+            return Err(Rejection::NotFresh);
         }
-        let entry = Tracked { report, received_ms: now_ms };
-        if let Some(t) = self.tracked.iter_mut().find(|t| t.report.vehicle_id == report.vehicle_id) {
-            *t = entry;
-        } else if self.tracked.push(entry).is_err() {
-            self.stats.rejected_table_full += 1;
-            return;
+        let slot = match self.peers.iter().position(|p| p.id == report.vehicle_id) {
+            Some(slot) => slot,
+            None => {
+                if self.peers.is_full() {
+                    self.expire(now_ms);
+                }
+                let peer = Peer { id: report.vehicle_id, sequence: 0, last_ms: now_ms, track: None };
+                self.peers.push(peer).map_err(|_| Rejection::TableFull)?;
+                self.peers.len() - 1
+            }
+        };
+        let Some(peer) = self.peers.get_mut(slot) else { return Err(Rejection::TableFull) };
+        // Sequence numbers start at 1: 0 is never above the "nothing seen" state of a new peer.
+        if sequence <= peer.sequence {
+            return Err(Rejection::Replayed);
         }
+        // The frame is authentic and fresh: its sequence number is spent whatever the checks below say.
+        peer.sequence = sequence;
+        peer.last_ms = now_ms;
+
+        let Some(path) = self.map.path(report.path) else { return Err(Rejection::UnknownPath) };
+        if !(-PATH_MARGIN_M..=path.length_m + PATH_MARGIN_M).contains(&report.position_m) {
+            return Err(Rejection::Implausible(Field::Position));
+        }
+        if report.x_m.abs() > self.extent_m || report.y_m.abs() > self.extent_m {
+            return Err(Rejection::Implausible(Field::Coordinates));
+        }
+        if let Some(track) = &peer.track {
+            let last = &track.report;
+            if report.timestamp_ms < last.timestamp_ms {
+                return Err(Rejection::TimeBackwards);
+            }
+            let dt_s = (report.timestamp_ms - last.timestamp_ms) as f32 / 1000.0;
+            let moved_m = libm::hypotf(report.x_m - last.x_m, report.y_m - last.y_m);
+            // A NaN distance (impossible after validation) would also be refused: it is not within reach.
+            let within_reach = moved_m <= config.max_speed_mps * dt_s + config.jump_margin_m;
+            if !within_reach {
+                return Err(Rejection::Jump);
+            }
+            if track.received_ms == now_ms {
+                self.stats.superseded += 1;
+            }
+        }
+        peer.track = Some(Track { report, received_ms: now_ms });
         self.stats.reports += 1;
+        Ok(())
     }
 
-    /// One decision step at `now_ms`: read what the link has, decide, write advisories.
+    /// Drops the tracks of silent vehicles, and forgets vehicles silent for longer than a replay could
+    /// still be fresh.
+    fn expire(&mut self, now_ms: u64) {
+        let stale_after = self.config.stale_after_ms;
+        let remember = stale_after.max(self.config.max_report_age_ms.saturating_add(self.config.max_clock_skew_ms));
+        for peer in self.peers.iter_mut() {
+            if peer.track.is_some_and(|t| now_ms.saturating_sub(t.received_ms) > stale_after) {
+                peer.track = None;
+                self.stats.stale_dropped += 1;
+            }
+        }
+        self.peers.retain(|p| p.track.is_some() || now_ms.saturating_sub(p.last_ms) <= remember);
+    }
+
+    /// One decision step at `now_ms`: read what the link has, decide, write advisories, each tagged with
+    /// the addressed vehicle's key.
     pub fn tick<L: Read + ReadReady + Write>(
         &mut self,
         link: &mut L,
@@ -211,16 +462,26 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
             }
             budget -= n;
             let mut accumulator = core::mem::take(&mut self.accumulator);
-            accumulator.feed(&buf[..n], |m| self.accept(m, now_ms));
+            accumulator.feed(&buf[..n], |m| {
+                let _ = self.accept(m, now_ms); // counted in the stats
+            });
             self.accumulator = accumulator;
         }
-        self.decide(now_ms, |advisory| {
+        // `decide` borrows the RSU; the emitter gets its own copy of the keys and the sequence counter.
+        let keys = self.keys.clone();
+        let mut sequence = self.sequence;
+        let summary = self.decide(now_ms, |advisory| {
             let mut frame = [0u8; MAX_COBS_FRAME_LEN];
-            match encode_cobs_frame(&Message::Advisory(*advisory), &mut frame) {
+            let key = keys.vehicle_key(advisory.vehicle_id);
+            let signed = Frame::new(Sender::Rsu, sequence, Message::Advisory(*advisory));
+            sequence += 1;
+            match encode_cobs_frame(&signed, Some(&key), &mut frame) {
                 Ok(bytes) => link.write_all(bytes).map_err(RsuError::Link),
                 Err(_) => Ok(()), // MAX_COBS_FRAME_LEN always fits a frame
             }
-        })
+        });
+        self.sequence = sequence;
+        summary
     }
 
     /// Decides for the tracked vehicles and hands each advisory to `emit`: [`Rsu::observe`], then
@@ -247,20 +508,17 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
         now_ms: u64,
         mut emit: impl FnMut(&Advisory) -> Result<(), X>,
     ) -> Result<TickSummary, X> {
-        let stale_after = self.config.stale_after_ms;
-        let before = self.tracked.len();
-        self.tracked.retain(|t| now_ms.saturating_sub(t.received_ms) <= stale_after);
-        self.stats.stale_dropped += (before - self.tracked.len()) as u64;
-
+        self.expire(now_ms);
         let mut all: Vec<Vehicle, T> = Vec::new();
-        for t in &self.tracked {
-            let _ = all.push(Vehicle::from_report(&t.report));
+        for track in self.peers.iter().filter_map(|p| p.track.as_ref()) {
+            let _ = all.push(Vehicle::from_report(&track.report));
         }
         let mut kept: Vec<Vehicle, N> = Vec::new();
         let mut dropped: Vec<u32, T> = Vec::new();
         select_nearest(self.map, &all, &mut kept, &mut dropped);
         let mut summary = TickSummary::default();
         for &id in &dropped {
+            self.stats.over_capacity += 1;
             let kind = AdvisoryKind::UseLocalPlanning(LocalPlanningReason::OverCapacity);
             self.send(now_ms, id, kind, &mut summary, &mut emit)?;
         }
@@ -359,8 +617,14 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
 
 #[cfg(test)]
 mod tests {
+    extern crate std;
+
+    use std::boxed::Box;
+
     use super::*;
-    use crate::message::Powertrain;
+    use crate::auth::Key;
+    use crate::map::paper_paths;
+    use crate::message::{MAX_FRAME_LEN, Powertrain};
 
     /// A policy that proposes a constant, to test the loop without weights.
     struct Constant(f32);
@@ -376,15 +640,25 @@ mod tests {
         }
     }
 
-    /// An in-memory link.
-    struct Link {
-        rx: heapless::Deque<u8, 8192>,
-        tx: heapless::Vec<u8, 8192>,
+    /// An in-memory link of `B` bytes each way.
+    struct Link<const B: usize> {
+        rx: heapless::Deque<u8, B>,
+        tx: heapless::Vec<u8, B>,
     }
-    impl embedded_io::ErrorType for Link {
+    impl<const B: usize> Link<B> {
+        fn new() -> Box<Self> {
+            Box::new(Self { rx: heapless::Deque::new(), tx: heapless::Vec::new() })
+        }
+        fn push(&mut self, bytes: &[u8]) {
+            for &b in bytes {
+                self.rx.push_back(b).unwrap();
+            }
+        }
+    }
+    impl<const B: usize> embedded_io::ErrorType for Link<B> {
         type Error = core::convert::Infallible;
     }
-    impl Read for Link {
+    impl<const B: usize> Read for Link<B> {
         fn read(&mut self, buf: &mut [u8]) -> Result<usize, Self::Error> {
             let mut n = 0;
             while n < buf.len() {
@@ -397,12 +671,12 @@ mod tests {
             Ok(n)
         }
     }
-    impl ReadReady for Link {
+    impl<const B: usize> ReadReady for Link<B> {
         fn read_ready(&mut self) -> Result<bool, Self::Error> {
             Ok(!self.rx.is_empty())
         }
     }
-    impl Write for Link {
+    impl<const B: usize> Write for Link<B> {
         fn write(&mut self, buf: &[u8]) -> Result<usize, Self::Error> {
             let n = buf.len().min(self.tx.capacity() - self.tx.len());
             let _ = self.tx.extend_from_slice(&buf[..n]);
@@ -412,57 +686,121 @@ mod tests {
             Ok(())
         }
     }
+    type SmallLink = Link<8192>;
 
-    fn report(id: u32, path: u8, s: f32) -> Message {
-        Message::Report(VehicleReport {
-            vehicle_id: id,
-            timestamp_ms: 0,
-            path,
-            position_m: s,
-            x_m: 0.0,
-            y_m: 0.0,
-            heading_rad: 0.0,
-            speed_mps: 5.0,
-            accel_mps2: 0.0,
-            powertrain: Powertrain::Petrol,
-        })
+    /// The senders' side: the same key derivation as the RSU's, one sequence counter (so every sender's
+    /// numbers increase).
+    struct Senders {
+        keys: KeySet,
+        sequence: u64,
     }
 
-    fn send(link: &mut Link, m: &Message) {
-        let mut buf = [0u8; MAX_COBS_FRAME_LEN];
-        let bytes = encode_cobs_frame(m, &mut buf).unwrap();
-        for &b in bytes.iter() {
-            link.rx.push_back(b).unwrap();
+    impl Senders {
+        fn new() -> Self {
+            Self { keys: KeySet::derive(b"rsu unit tests"), sequence: 0 }
+        }
+
+        fn rsu<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize>(
+            &self,
+            map: &'m IntersectionMap,
+            policy: P,
+            config: RsuConfig,
+            presets: &[f32],
+        ) -> Box<Rsu<'m, P, N, E, T>> {
+            Box::new(Rsu::new(map, policy, config, presets, self.keys.clone()))
+        }
+
+        /// A frame from `sender` under `key`, with the next sequence number.
+        fn frame(
+            &mut self,
+            sender: Sender,
+            message: Message,
+            key: Option<&Key>,
+        ) -> heapless::Vec<u8, MAX_COBS_FRAME_LEN> {
+            self.sequence += 1;
+            self.frame_at(self.sequence, sender, message, key)
+        }
+
+        fn frame_at(
+            &self,
+            sequence: u64,
+            sender: Sender,
+            message: Message,
+            key: Option<&Key>,
+        ) -> heapless::Vec<u8, MAX_COBS_FRAME_LEN> {
+            let mut buf = [0u8; MAX_COBS_FRAME_LEN];
+            let bytes = encode_cobs_frame(&Frame::new(sender, sequence, message), key, &mut buf).unwrap();
+            heapless::Vec::from_slice(bytes).unwrap()
+        }
+
+        /// `report`, authenticated by its vehicle.
+        fn report(&mut self, report: VehicleReport) -> heapless::Vec<u8, MAX_COBS_FRAME_LEN> {
+            let key = self.keys.vehicle_key(report.vehicle_id);
+            self.frame(Sender::Vehicle(report.vehicle_id), Message::Report(report), Some(&key))
+        }
+
+        /// `command`, authenticated by the operator.
+        fn command(&mut self, command: OperatorCommand) -> heapless::Vec<u8, MAX_COBS_FRAME_LEN> {
+            let key = self.keys.operator_key().clone();
+            self.frame(Sender::Operator, Message::Operator(command), Some(&key))
         }
     }
 
-    fn advisories(link: &mut Link) -> heapless::Vec<Advisory, 64> {
-        let mut out = heapless::Vec::new();
+    /// Vehicle `id` at `s` along `path` of the paper map, at its true pose, stamped `t_ms`.
+    fn report_at(id: u32, path: u8, s: f32, t_ms: u64) -> VehicleReport {
+        let ([x_m, y_m], heading_rad) = paper_paths()[path as usize].pose_at(s);
+        VehicleReport {
+            vehicle_id: id,
+            timestamp_ms: t_ms,
+            path,
+            position_m: s,
+            x_m,
+            y_m,
+            heading_rad,
+            speed_mps: 5.0,
+            accel_mps2: 0.0,
+            powertrain: Powertrain::Petrol,
+        }
+    }
+
+    fn report(id: u32, path: u8, s: f32) -> VehicleReport {
+        report_at(id, path, s, 1000)
+    }
+
+    /// Decodes what the RSU wrote, checking every advisory's tag under its vehicle's key.
+    fn advisories<const B: usize>(link: &mut Link<B>, keys: &KeySet) -> std::vec::Vec<Advisory> {
+        let mut out = std::vec::Vec::new();
         let mut acc = FrameAccumulator::<MAX_COBS_FRAME_LEN>::new();
         acc.feed(&link.tx, |m| {
-            if let Ok(Message::Advisory(a)) = m {
-                out.push(a).unwrap();
-            }
+            let d = m.unwrap();
+            let Message::Advisory(a) = d.frame.message else { panic!("not an advisory") };
+            assert_eq!(d.frame.sender, Sender::Rsu);
+            assert!(d.verify(&keys.vehicle_key(a.vehicle_id)));
+            out.push(a);
         });
         link.tx.clear();
         out
     }
 
+    fn paper() -> IntersectionMap {
+        IntersectionMap::paper()
+    }
+
     #[test]
     fn tick_answers_every_reporting_vehicle() {
-        let map = IntersectionMap::paper();
-        let mut rsu: Rsu<'_, _, 4, 12, 16> = Rsu::new(&map, Constant(1.0), RsuConfig::default(), &[0.1, 0.9]);
-        let mut link = Link { rx: heapless::Deque::new(), tx: heapless::Vec::new() };
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(1.0), RsuConfig::default(), &[0.1, 0.9]);
+        let mut link = SmallLink::new();
         for id in 0..6 {
-            send(&mut link, &report(id, (id % 12) as u8, 10.0 + 10.0 * id as f32));
+            link.push(&tx.report(report(id, (id % 12) as u8, 10.0 + 10.0 * id as f32)));
         }
-        send(&mut link, &report(99, 200, 10.0)); // unknown path
-        link.rx.push_back(0x42).unwrap(); // garbage frame
-        link.rx.push_back(0x00).unwrap();
-        send(&mut link, &Message::Operator(OperatorCommand::SelectPolicy(1)));
-        let summary = rsu.tick(&mut link, 1000).unwrap();
+        link.push(&tx.report(VehicleReport { path: 200, ..report(99, 0, 10.0) })); // unknown path
+        link.push(&[0x42, 0x00]); // garbage frame
+        link.push(&tx.command(OperatorCommand::SelectPolicy(1)));
+        let summary = rsu.tick(&mut *link, 1000).unwrap();
         assert_eq!(summary, TickSummary { controlled: 4, advised: 4, local_planning: 2 });
-        let out = advisories(&mut link);
+        let out = advisories(&mut link, &tx.keys);
         assert_eq!(out.len(), 6);
         // The two farthest (ids 0 and 1, at s = 10 and 20) are over capacity.
         for a in &out {
@@ -474,21 +812,23 @@ mod tests {
         }
         let stats = rsu.stats();
         assert_eq!((stats.rejected_unknown_path, stats.rejected_frames, stats.operator_commands), (1, 1, 1));
+        assert_eq!((stats.over_capacity, stats.reports), (2, 6));
         assert_eq!(rsu.omega(), 0.9);
     }
 
     #[test]
     fn shield_off_only_clamps() {
-        let map = IntersectionMap::paper();
+        let map = paper();
         // Two vehicles 1 m apart on one path: the shield rejects both, clamping alone does not.
         for (shield, advised) in [(true, 0), (false, 2)] {
+            let mut tx = Senders::new();
             let config = RsuConfig { shield, ..RsuConfig::default() };
-            let mut rsu: Rsu<'_, _, 4, 12, 16> = Rsu::new(&map, Constant(9.0), config, &[]);
-            let mut link = Link { rx: heapless::Deque::new(), tx: heapless::Vec::new() };
-            send(&mut link, &report(1, 1, 50.0));
-            send(&mut link, &report(2, 1, 51.0));
-            assert_eq!(rsu.tick(&mut link, 0).unwrap().advised, advised);
-            for a in advisories(&mut link) {
+            let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(9.0), config, &[]);
+            let mut link = SmallLink::new();
+            link.push(&tx.report(report(1, 1, 50.0)));
+            link.push(&tx.report(report(2, 1, 51.0)));
+            assert_eq!(rsu.tick(&mut *link, 1000).unwrap().advised, advised);
+            for a in advisories(&mut link, &tx.keys) {
                 if let AdvisoryKind::Accelerate { accel_mps2, .. } = a.kind {
                     assert_eq!(accel_mps2, 5.0);
                 }
@@ -497,17 +837,351 @@ mod tests {
     }
 
     #[test]
-    fn silent_vehicles_are_dropped() {
-        let map = IntersectionMap::paper();
-        let mut rsu: Rsu<'_, _, 4, 12, 16> = Rsu::new(&map, Constant(0.0), RsuConfig::default(), &[]);
-        let mut link = Link { rx: heapless::Deque::new(), tx: heapless::Vec::new() };
-        send(&mut link, &report(1, 1, 50.0));
-        assert_eq!(rsu.tick(&mut link, 0).unwrap().controlled, 1);
-        assert_eq!(rsu.tick(&mut link, 400).unwrap().controlled, 1);
-        assert_eq!(rsu.tick(&mut link, 600).unwrap().controlled, 0);
+    fn silent_vehicles_are_dropped_and_the_empty_scene_is_served() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let mut link = SmallLink::new();
+        // An empty scene: nothing to advise, nothing refused.
+        assert_eq!(rsu.tick(&mut *link, 0).unwrap(), TickSummary::default());
+        link.push(&tx.report(report_at(1, 1, 50.0, 0)));
+        assert_eq!(rsu.tick(&mut *link, 0).unwrap().controlled, 1);
+        assert_eq!(rsu.tick(&mut *link, 400).unwrap().controlled, 1);
+        assert_eq!(rsu.tick(&mut *link, 600).unwrap().controlled, 0);
         assert_eq!(rsu.stats().stale_dropped, 1);
-        send(&mut link, &Message::Operator(OperatorCommand::SelectPolicy(3)));
-        rsu.tick(&mut link, 700).unwrap();
+        assert_eq!(rsu.tracked(), 0);
+        link.push(&tx.command(OperatorCommand::SelectPolicy(3)));
+        rsu.tick(&mut *link, 700).unwrap();
         assert_eq!(rsu.stats().rejected_operator, 1);
+        // After silence the vehicle is picked up afresh, wherever it now is.
+        link.push(&tx.report(report_at(1, 1, 90.0, 800)));
+        assert_eq!(rsu.tick(&mut *link, 800).unwrap().controlled, 1);
+        assert_eq!(rsu.stats().rejected_jump, 0);
+    }
+
+    /// Feeds each frame to a fresh RSU that also holds one good vehicle, and checks the frame's typed
+    /// rejection and that the good vehicle is still served.
+    #[test]
+    fn garbage_truncated_and_invalid_frames_are_typed_and_counted() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let good = tx.report(report(1, 1, 50.0));
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&good).as_result(), 1000), Ok(()));
+
+        let whole = tx.report(report(2, 2, 50.0));
+        let mut raw = [0u8; MAX_FRAME_LEN];
+        let n = unstuff(&whole, &mut raw);
+        // Every truncation: typed errors or a failed tag, never a panic or an acceptance.
+        for cut in 0..n {
+            let r = rsu.accept(crate::message::decode_frame(&raw[..cut]), 1000);
+            assert!(matches!(r, Err(Rejection::Decode(_)) | Err(Rejection::Tampered)), "cut {cut}: {r:?}");
+        }
+        assert_eq!(
+            rsu.accept(crate::message::decode_frame(&[0x13, 0x37]), 1000),
+            Err(Rejection::Decode(DecodeError::Version { found: 0x13 }))
+        );
+        let mut broken = [0x05, 0x01, 0x00];
+        assert_eq!(
+            rsu.accept(crate::message::decode_cobs_frame(&mut broken), 1000),
+            Err(Rejection::Decode(DecodeError::Framing))
+        );
+        let invalid = [
+            (VehicleReport { speed_mps: f32::NAN, ..report(3, 1, 40.0) }, Field::Speed),
+            (VehicleReport { speed_mps: -2.0, ..report(3, 1, 40.0) }, Field::Speed),
+            (VehicleReport { speed_mps: 80.0, ..report(3, 1, 40.0) }, Field::Speed),
+            (VehicleReport { accel_mps2: 40.0, ..report(3, 1, 40.0) }, Field::Acceleration),
+            (VehicleReport { x_m: f32::INFINITY, ..report(3, 1, 40.0) }, Field::Coordinates),
+            (VehicleReport { heading_rad: f32::NAN, ..report(3, 1, 40.0) }, Field::Heading),
+            (VehicleReport { position_m: f32::NEG_INFINITY, ..report(3, 1, 40.0) }, Field::Position),
+        ];
+        for (r, field) in invalid {
+            let frame = tx.report(r);
+            assert_eq!(
+                rsu.accept(decode_cobs_frame_copy(&frame).as_result(), 1000),
+                Err(Rejection::Decode(DecodeError::InvalidField(field)))
+            );
+        }
+        let stats = rsu.stats();
+        assert_eq!(stats.rejected_invalid_field, 7);
+        assert_eq!(stats.rejected_version, 1);
+        assert_eq!(stats.reports, 1);
+        let mut sink = SmallLink::new();
+        assert_eq!(rsu.tick(&mut *sink, 1000).unwrap().controlled, 1);
+    }
+
+    #[test]
+    fn wrong_version_is_counted() {
+        let map = paper();
+        let tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let key = tx.keys.vehicle_key(1);
+        let frame = Frame { version: 3, ..Frame::new(Sender::Vehicle(1), 1, Message::Report(report(1, 1, 50.0))) };
+        let mut buf = [0u8; MAX_COBS_FRAME_LEN];
+        let mut bytes = heapless::Vec::<u8, MAX_COBS_FRAME_LEN>::from_slice(
+            encode_cobs_frame(&frame, Some(&key), &mut buf).unwrap(),
+        )
+        .unwrap();
+        let r = rsu.accept(crate::message::decode_cobs_frame(&mut bytes), 1000);
+        assert_eq!(r, Err(Rejection::Decode(DecodeError::Version { found: 3 })));
+        assert_eq!((rsu.stats().rejected_version, rsu.stats().rejected_frames), (1, 1));
+    }
+
+    #[test]
+    fn implausible_reports_are_refused_and_counted() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let length = map.path(1).unwrap().length_m;
+        let cases = [
+            (VehicleReport { path: 12, ..report(5, 1, 40.0) }, Rejection::UnknownPath),
+            (VehicleReport { path: 255, ..report(5, 1, 40.0) }, Rejection::UnknownPath),
+            (VehicleReport { position_m: -20.0, ..report(5, 1, 40.0) }, Rejection::Implausible(Field::Position)),
+            (
+                VehicleReport { position_m: length + 20.0, ..report(5, 1, 40.0) },
+                Rejection::Implausible(Field::Position),
+            ),
+            (VehicleReport { x_m: 4000.0, ..report(5, 1, 40.0) }, Rejection::Implausible(Field::Coordinates)),
+            (VehicleReport { y_m: -900.0, ..report(5, 1, 40.0) }, Rejection::Implausible(Field::Coordinates)),
+            (report_at(5, 1, 40.0, 1201), Rejection::NotFresh),
+            (report_at(5, 1, 40.0, 5000), Rejection::NotFresh),
+        ];
+        for (r, expected) in cases {
+            let frame = tx.report(r);
+            assert_eq!(rsu.accept(decode_cobs_frame_copy(&frame).as_result(), 1000), Err(expected), "{r:?}");
+        }
+        // Stamped 1001 ms before the RSU's clock: too old (1000 ms is the limit, and still accepted).
+        let old = tx.report(report_at(5, 1, 40.0, 1000));
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&old).as_result(), 2001), Err(Rejection::NotFresh));
+        let edge = tx.report(report_at(5, 1, 40.0, 1001));
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&edge).as_result(), 2001), Ok(()));
+        let s = rsu.stats();
+        assert_eq!((s.rejected_unknown_path, s.rejected_implausible, s.rejected_not_fresh, s.reports), (2, 4, 3, 1));
+    }
+
+    #[test]
+    fn timestamps_going_back_and_position_jumps_are_refused() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let mut link = SmallLink::new();
+        link.push(&tx.report(report_at(1, 1, 40.0, 1000)));
+        link.push(&tx.report(report_at(2, 4, 40.0, 1000)));
+        rsu.tick(&mut *link, 1000).unwrap();
+        // Vehicle 1: a report stamped earlier than its last (with a fresh sequence number).
+        link.push(&tx.report(report_at(1, 1, 41.0, 900)));
+        // Vehicle 2: 100 m in 100 ms (the bound is 50 m/s · 0.1 s + 5 m = 10 m), then a plausible 1.5 m.
+        link.push(&tx.report(report_at(2, 4, 140.0, 1100)));
+        link.push(&tx.report(report_at(2, 4, 41.5, 1100)));
+        rsu.tick(&mut *link, 1100).unwrap();
+        let s = rsu.stats();
+        assert_eq!((s.rejected_time_backwards, s.rejected_jump, s.reports), (1, 1, 3));
+        let nodes = rsu.graph().nodes();
+        assert_eq!(nodes.len(), 2);
+        assert_eq!(nodes[0].vehicle.s_m, 40.0, "vehicle 1 keeps its last good report");
+        assert_eq!(nodes[1].vehicle.s_m, 41.5);
+    }
+
+    #[test]
+    fn duplicate_ids_in_one_tick_keep_the_last_report() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let mut link = SmallLink::new();
+        for s in [40.0, 41.0, 42.0] {
+            link.push(&tx.report(report_at(7, 3, s, 1000)));
+        }
+        let summary = rsu.tick(&mut *link, 1000).unwrap();
+        assert_eq!(summary.controlled, 1);
+        assert_eq!(rsu.graph().nodes()[0].vehicle.s_m, 42.0);
+        assert_eq!((rsu.stats().reports, rsu.stats().superseded), (3, 2));
+        assert_eq!(advisories(&mut link, &tx.keys).len(), 1, "one advisory per vehicle");
+    }
+
+    #[test]
+    fn unauthenticated_tampered_replayed_and_wrong_key_frames_are_counted_apart() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[0.2]);
+        let check = |rsu: &mut Rsu<'_, Constant, 4, 12, 16>, frame: &[u8], expected: Result<(), Rejection>| {
+            assert_eq!(rsu.accept(decode_cobs_frame_copy(frame).as_result(), 1000), expected);
+        };
+        let good = tx.report(report(1, 1, 50.0));
+        check(&mut rsu, &good, Ok(()));
+        // The same bytes again: a replay.
+        check(&mut rsu, &good, Err(Rejection::Replayed));
+        // An older sequence number, properly tagged: a replay too.
+        let key1 = tx.keys.vehicle_key(1);
+        let old = tx.frame_at(1, Sender::Vehicle(1), Message::Report(report(1, 1, 50.5)), Some(&key1));
+        check(&mut rsu, &old, Err(Rejection::Replayed));
+        // No tag.
+        let untagged = tx.frame(Sender::Vehicle(1), Message::Report(report(1, 1, 51.0)), None);
+        check(&mut rsu, &untagged, Err(Rejection::Unauthenticated));
+        // A payload byte changed after tagging (the speed's lowest mantissa byte).
+        let mut raw = [0u8; MAX_FRAME_LEN];
+        let fresh = tx.report(report(1, 1, 51.0));
+        let n = unstuff(&fresh, &mut raw);
+        raw[n - TAG_LEN_FOR_TESTS - 10] ^= 0x01;
+        assert_eq!(rsu.accept(crate::message::decode_frame(&raw[..n]), 1000), Err(Rejection::Tampered));
+        // A vehicle's report tagged with another vehicle's key, claiming that vehicle as sender.
+        let key2 = tx.keys.vehicle_key(2);
+        let forged = tx.frame(Sender::Vehicle(1), Message::Report(report(1, 1, 52.0)), Some(&key2));
+        check(&mut rsu, &forged, Err(Rejection::Tampered));
+        // Vehicle 2, authentic, reporting about vehicle 1.
+        let impersonation = tx.frame(Sender::Vehicle(2), Message::Report(report(1, 1, 52.0)), Some(&key2));
+        check(&mut rsu, &impersonation, Err(Rejection::WrongKey));
+        // Vehicle 2, authentic, trying to set ω: only the operator may.
+        let omega = tx.frame(Sender::Vehicle(2), Message::Operator(OperatorCommand::SetOmega(1.0)), Some(&key2));
+        check(&mut rsu, &omega, Err(Rejection::WrongKey));
+        let select = tx.frame(Sender::Vehicle(2), Message::Operator(OperatorCommand::SelectPolicy(0)), Some(&key2));
+        check(&mut rsu, &select, Err(Rejection::WrongKey));
+        // Claiming to be the operator, under a vehicle key.
+        let fake_operator = tx.frame(Sender::Operator, Message::Operator(OperatorCommand::SetOmega(1.0)), Some(&key2));
+        check(&mut rsu, &fake_operator, Err(Rejection::Tampered));
+        assert_eq!(rsu.omega(), 0.5);
+        // The operator, properly: applied once, refused when replayed.
+        let command = tx.command(OperatorCommand::SetOmega(0.9));
+        check(&mut rsu, &command, Ok(()));
+        check(&mut rsu, &command, Err(Rejection::Replayed));
+        assert_eq!(rsu.omega(), 0.9);
+        let select = tx.command(OperatorCommand::SelectPolicy(0));
+        check(&mut rsu, &select, Ok(()));
+        assert_eq!(rsu.omega(), 0.2);
+        // An advisory arriving (an echo) is neither applied nor an authentication failure.
+        let echo = tx.frame(
+            Sender::Rsu,
+            Message::Advisory(Advisory {
+                vehicle_id: 1,
+                timestamp_ms: 0,
+                kind: AdvisoryKind::UseLocalPlanning(LocalPlanningReason::OverCapacity),
+            }),
+            Some(&key1),
+        );
+        check(&mut rsu, &echo, Err(Rejection::Echo));
+
+        let s = rsu.stats();
+        assert_eq!(s.rejected_replayed, 3);
+        assert_eq!(s.rejected_unauthenticated, 1);
+        assert_eq!(s.rejected_tampered, 3);
+        assert_eq!(s.rejected_wrong_key, 3);
+        assert_eq!(s.rejected_frames, 1);
+        assert_eq!((s.reports, s.operator_commands), (1, 2));
+        // Vehicle 1 is served on its one authentic report.
+        let mut sink = SmallLink::new();
+        assert_eq!(rsu.tick(&mut *sink, 1000).unwrap().controlled, 1);
+        assert_eq!(rsu.graph().nodes()[0].vehicle.s_m, 50.0);
+    }
+
+    #[test]
+    fn an_rsu_with_other_keys_accepts_nothing() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let other = KeySet::derive(b"another deployment");
+        let _ = &mut tx;
+        let mut rsu: Rsu<'_, _, 4, 12, 16> = Rsu::new(&map, Constant(0.0), RsuConfig::default(), &[], other);
+        let mut link = SmallLink::new();
+        link.push(&tx.report(report(1, 1, 50.0)));
+        link.push(&tx.command(OperatorCommand::SetOmega(0.1)));
+        assert_eq!(rsu.tick(&mut *link, 1000).unwrap().controlled, 0);
+        assert_eq!(rsu.stats().rejected_tampered, 2);
+        assert_eq!(rsu.omega(), 0.5);
+    }
+
+    #[test]
+    fn replays_are_caught_after_the_sender_goes_stale() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let mut link = SmallLink::new();
+        let frame = tx.report(report_at(1, 1, 50.0, 1000));
+        link.push(&frame);
+        rsu.tick(&mut *link, 1000).unwrap();
+        // 700 ms later the track is stale, but the report is still fresh: its sequence number is remembered.
+        rsu.tick(&mut *link, 1700).unwrap();
+        assert_eq!(rsu.tracked(), 0);
+        link.push(&frame);
+        rsu.tick(&mut *link, 1700).unwrap();
+        assert_eq!(rsu.stats().rejected_replayed, 1);
+        // Later still, the replay is no longer fresh.
+        link.push(&frame);
+        rsu.tick(&mut *link, 2300).unwrap();
+        assert_eq!((rsu.stats().rejected_not_fresh, rsu.stats().reports), (1, 1));
+    }
+
+    #[test]
+    fn a_full_table_refuses_new_vehicles_and_counts_them() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 6>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let mut link = SmallLink::new();
+        for id in 0..10 {
+            link.push(&tx.report(report(id, (id % 12) as u8, 30.0)));
+        }
+        let summary = rsu.tick(&mut *link, 1000).unwrap();
+        assert_eq!(summary.controlled, 4);
+        let s = rsu.stats();
+        assert_eq!((s.reports, s.rejected_table_full, s.over_capacity), (6, 4, 2));
+        // Once the tracked vehicles have been silent past the replay window, new ones get their slots.
+        link.push(&tx.report(report_at(20, 1, 30.0, 2500)));
+        assert_eq!(rsu.tick(&mut *link, 2500).unwrap().controlled, 1);
+    }
+
+    /// 200 authenticated reports in one tick, at the deployed capacities: the graph holds `N_MAX`, the
+    /// tracking table `T`, the rest is counted, and the tick's work is bounded (every frame read and
+    /// verified once, one advisory per tracked vehicle). The wall-clock bound is deliberately generous (a
+    /// debug build on a shared machine): it catches a hang or a blow-up, not the budget; the real figure
+    /// is `cargo bench -p rsu-runtime --bench tick`.
+    #[cfg(feature = "embedded-model")]
+    #[test]
+    fn a_flood_of_200_reports_is_bounded() {
+        use crate::graph::{E_MAX, N_MAX};
+        use crate::model::{EMBEDDED_WEIGHTS, NativeActor};
+        const T: usize = 64;
+        let map = paper();
+        let mut tx = Senders::new();
+        let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
+        let mut rsu = tx.rsu::<_, N_MAX, E_MAX, T>(&map, actor, RsuConfig::default(), &[]);
+        let mut link = Link::<{ 1 << 15 }>::new();
+        for id in 0..200u32 {
+            let path = (id % 12) as u8;
+            link.push(&tx.report(report(id, path, 5.0 + (id / 12) as f32 * 6.0)));
+        }
+        let bytes = link.rx.len();
+        assert!(bytes <= RsuConfig::default().max_read_per_tick, "{bytes} B of reports");
+        let started = std::time::Instant::now();
+        let summary = rsu.tick(&mut *link, 1000).unwrap();
+        let elapsed = started.elapsed();
+        assert!(link.rx.is_empty(), "every frame was read in the tick");
+        assert_eq!(summary.controlled, N_MAX);
+        assert_eq!(summary.advised + summary.local_planning, T);
+        let s = rsu.stats();
+        assert_eq!(s.reports, T as u64);
+        assert_eq!(s.rejected_table_full, 200 - T as u64);
+        assert_eq!(s.over_capacity, (T - N_MAX) as u64);
+        assert_eq!(advisories(&mut link, &tx.keys).len(), T);
+        std::println!("one tick, 200 reports, N_MAX = {N_MAX}: {elapsed:?} (debug build)");
+        assert!(elapsed < std::time::Duration::from_secs(5), "one tick took {elapsed:?}");
+    }
+
+    const TAG_LEN_FOR_TESTS: usize = crate::auth::TAG_LEN;
+
+    /// An owned copy of a stuffed frame, decoded.
+    struct Owned(heapless::Vec<u8, MAX_COBS_FRAME_LEN>);
+    fn decode_cobs_frame_copy(frame: &[u8]) -> Owned {
+        Owned(heapless::Vec::from_slice(frame).unwrap())
+    }
+    impl Owned {
+        fn as_result(&mut self) -> Result<Decoded<'_>, DecodeError> {
+            crate::message::decode_cobs_frame(&mut self.0)
+        }
+    }
+
+    /// Un-stuffs a COBS frame into `out`, returning its length.
+    fn unstuff(frame: &[u8], out: &mut [u8; MAX_FRAME_LEN]) -> usize {
+        let mut copy = heapless::Vec::<u8, MAX_COBS_FRAME_LEN>::from_slice(frame).unwrap();
+        let n = copy.len() - 1;
+        let len = cobs::decode_in_place(&mut copy[..n]).unwrap();
+        out[..len].copy_from_slice(&copy[..len]);
+        len
     }
 }

@@ -1,12 +1,14 @@
-//! Property tests: no byte sequence and no report set panics, and nothing non-finite leaves the RSU.
+//! Property tests: no byte sequence and no report set panics, no unauthenticated byte sequence is ever
+//! accepted, and nothing non-finite leaves the RSU.
 #![cfg(feature = "std")]
 
 use proptest::prelude::*;
+use rsu_runtime::auth::KeySet;
 use rsu_runtime::graph::{E_MAX, N_MAX, RsuGraph, Vehicle};
 use rsu_runtime::map::IntersectionMap;
 use rsu_runtime::message::{
-    AdvisoryKind, FrameAccumulator, MAX_COBS_FRAME_LEN, Message, Powertrain, VehicleReport, decode_cobs_frame,
-    decode_frame, encode_cobs_frame,
+    AdvisoryKind, Frame, FrameAccumulator, MAX_COBS_FRAME_LEN, Message, Powertrain, Sender, VehicleReport,
+    decode_cobs_frame, decode_frame, encode_cobs_frame,
 };
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor, Policy};
 use rsu_runtime::rsu::{Rsu, RsuConfig};
@@ -23,7 +25,8 @@ fn any_f32() -> impl Strategy<Value = f32> {
 }
 
 fn any_report() -> impl Strategy<Value = VehicleReport> {
-    (0u32..64, any::<u64>(), 0u8..16, any_f32(), any_f32(), any_f32(), any_f32(), any_f32(), any_f32(), any::<bool>())
+    let timestamp = prop_oneof![3 => 0u64..2500, 1 => any::<u64>()];
+    (0u32..64, timestamp, 0u8..16, any_f32(), any_f32(), any_f32(), any_f32(), any_f32(), any_f32(), any::<bool>())
         .prop_map(|(id, t, path, s, x, y, h, v, a, e)| VehicleReport {
             vehicle_id: id,
             timestamp_ms: t,
@@ -78,15 +81,31 @@ proptest! {
     }
 
     #[test]
-    fn valid_reports_round_trip(report in any_report()) {
-        let message = Message::Report(report);
+    fn unauthenticated_bytes_are_never_accepted(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
+        let map = IntersectionMap::paper();
+        let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
+        let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64>> =
+            Box::new(Rsu::new(&map, actor, RsuConfig::default(), &[0.2, 0.8], KeySet::derive(b"properties")));
+        let mut acc = FrameAccumulator::<MAX_COBS_FRAME_LEN>::new();
+        acc.feed(&bytes, |m| { let _ = rsu.accept(m, 1000); });
+        let stats = rsu.stats();
+        prop_assert_eq!((stats.reports, stats.operator_commands), (0, 0));
+        prop_assert_eq!(rsu.omega(), 0.5);
+    }
+
+    #[test]
+    fn valid_reports_round_trip(report in any_report(), sequence in any::<u64>()) {
+        let keys = KeySet::derive(b"properties");
+        let key = keys.vehicle_key(report.vehicle_id);
+        let frame = Frame::new(Sender::Vehicle(report.vehicle_id), sequence, Message::Report(report));
         let mut buf = [0u8; MAX_COBS_FRAME_LEN];
-        let frame = encode_cobs_frame(&message, &mut buf).unwrap();
-        let mut copy = frame.to_vec();
+        let encoded = encode_cobs_frame(&frame, Some(&key), &mut buf).unwrap();
+        let mut copy = encoded.to_vec();
         match decode_cobs_frame(&mut copy) {
             Ok(decoded) => {
                 prop_assert!(report.validate().is_ok());
-                prop_assert_eq!(decoded, message);
+                prop_assert_eq!(decoded.frame, frame);
+                prop_assert!(decoded.verify(&key));
             }
             Err(_) => prop_assert!(report.validate().is_err()),
         }
@@ -118,14 +137,18 @@ proptest! {
         let map = IntersectionMap::paper();
         let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
         let config = RsuConfig { omega, ..RsuConfig::default() };
-        let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64>> = Box::new(Rsu::new(&map, actor, config, &[0.2, 0.8]));
-        for r in &reports {
-            let message = match r.validate() {
-                Ok(()) => Ok(Message::Report(*r)),
-                Err(field) => Err(rsu_runtime::message::DecodeError::InvalidField(field)),
-            };
-            rsu.accept(message, 1000);
+        let keys = KeySet::derive(b"properties");
+        let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64>> = Box::new(Rsu::new(&map, actor, config, &[0.2, 0.8], keys.clone()));
+        for (sequence, r) in reports.iter().enumerate() {
+            let frame = Frame::new(Sender::Vehicle(r.vehicle_id), sequence as u64 + 1, Message::Report(*r));
+            let mut buf = [0u8; MAX_COBS_FRAME_LEN];
+            let encoded = encode_cobs_frame(&frame, Some(&keys.vehicle_key(r.vehicle_id)), &mut buf).unwrap();
+            let _ = rsu.accept(decode_cobs_frame(encoded), 1000);
         }
+        let stats = rsu.stats();
+        let refused = stats.rejected_frames + stats.rejected_not_fresh + stats.rejected_unknown_path
+            + stats.rejected_implausible + stats.rejected_time_backwards + stats.rejected_jump + stats.rejected_table_full;
+        prop_assert_eq!(stats.reports + refused, reports.len() as u64);
         let mut advised = 0usize;
         let summary = rsu.decide(1000, |a| {
             if let AdvisoryKind::Accelerate { accel_mps2, .. } = a.kind {

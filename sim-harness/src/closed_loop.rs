@@ -1,7 +1,8 @@
 //! The closed loop: real SUMO, every decision through `rsu-runtime` exactly as an RSU makes it.
 //!
 //! Each 100 ms step: SUMO's state (one junction context subscription) → one `VehicleReport` per vehicle,
-//! encoded as a COBS/postcard frame and decoded by the RSU's own decoder → graph → policy (native or tract)
+//! encoded as a COBS/postcard frame tagged with the vehicle's own key, decoded and authenticated by the RSU's
+//! own decoder and checks (keys derived from the run seed at the start of the run, never stored) → graph → policy (native or tract)
 //! → shield → accelerations applied with speed mode 32 and `setSpeed(v + a·dt)`. Vehicles advised to plan
 //! locally, or beyond the RSU's capacity, get SUMO's own safe driving back (speed mode 31, speed released).
 //! The step's reward terms and every trip's travel time and CO₂ are recorded through [`crate::metrics`].
@@ -17,11 +18,12 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
+use rsu_runtime::auth::{Key, KeySet};
 use rsu_runtime::graph::{E_MAX, Graph, N_MAX};
 use rsu_runtime::map::IntersectionMap;
 use rsu_runtime::message::{
-    AdvisoryKind, MAX_COBS_FRAME_LEN, Message, Powertrain, VehicleReport, decode_cobs_frame, encode_cobs_frame,
-    heading_from_navigational_deg,
+    AdvisoryKind, Frame, MAX_COBS_FRAME_LEN, Message, Powertrain, Sender, VehicleReport, decode_cobs_frame,
+    encode_cobs_frame, heading_from_navigational_deg,
 };
 use rsu_runtime::model::Policy;
 use rsu_runtime::rsu::{Rsu, RsuConfig};
@@ -98,6 +100,14 @@ pub struct RunResult {
     pub tripinfo: PathBuf,
     /// Wall time of the loop, s.
     pub wall_s: f64,
+    /// Reports the RSU accepted.
+    pub reports_accepted: u64,
+    /// Authenticated reports the RSU refused as implausible (off the path or map, time going back,
+    /// position jumps, not fresh) or for a full table.
+    pub reports_implausible: u64,
+    /// Frames the RSU refused as unauthenticated, tampered, wrong-key or replayed: 0 in a run without an
+    /// attacker, since the harness signs every report with the vehicle's key.
+    pub auth_failures: u64,
 }
 
 impl RunResult {
@@ -153,6 +163,19 @@ struct Tracked {
     planned: PlannedVehicle,
     numeric_id: u32,
     co2_mg: f64,
+    /// The vehicle's own key, as provisioned from the RSU's master key.
+    key: Key,
+    /// Sequence number of the vehicle's last report.
+    sequence: u64,
+}
+
+/// The run's key set: derived from the experiment seed, so a run is reproducible and no key is stored.
+/// (Simulation keys only: a 64-bit seed is not a deployment secret.)
+pub fn run_keys(seed: u64) -> KeySet {
+    let mut secret = [0u8; 32];
+    secret[..24].copy_from_slice(b"sim-harness run keys v1 ");
+    secret[24..].copy_from_slice(&seed.to_le_bytes());
+    KeySet::derive(&secret)
 }
 
 /// A scenario written to disk and everything the loop derives from it once (map, lane offsets, plan).
@@ -221,6 +244,7 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     omega: f32,
     sumo: Option<Sumo>,
     rsu: Box<Rsu<'s, P, N_MAX, E_MAX, TRACKED>>,
+    keys: KeySet,
     tracked: BTreeMap<String, Tracked>,
     next_id: u32,
     departed: usize,
@@ -254,12 +278,14 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             .map_err(|e| e.to_string())?;
         }
         let rsu_config = RsuConfig { omega: config.omega, shield: config.shield, ..RsuConfig::default() };
-        let rsu = Box::new(Rsu::new(prepared.map(), policy, rsu_config, &[]));
+        let keys = run_keys(config.seed);
+        let rsu = Box::new(Rsu::new(prepared.map(), policy, rsu_config, &[], keys.clone()));
         Ok(Self {
             prepared,
             omega: config.omega,
             sumo: Some(sumo),
             rsu,
+            keys,
             tracked: BTreeMap::new(),
             next_id: 1,
             departed: 0,
@@ -277,6 +303,9 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 step_records: Vec::new(),
                 tripinfo: prepared.files.tripinfo.clone(),
                 wall_s: 0.0,
+                reports_accepted: 0,
+                reports_implausible: 0,
+                auth_failures: 0,
             },
             started: std::time::Instant::now(),
         })
@@ -295,7 +324,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         let collided: std::collections::HashSet<&str> = step.colliding.iter().map(String::as_str).collect();
         for id in &step.departed {
             if let Some(planned) = self.prepared.plan.get(id) {
-                let t = Tracked { planned: planned.clone(), numeric_id: self.next_id, co2_mg: 0.0 };
+                let key = self.keys.vehicle_key(self.next_id);
+                let t = Tracked { planned: planned.clone(), numeric_id: self.next_id, co2_mg: 0.0, key, sequence: 0 };
                 self.tracked.insert(id.clone(), t);
                 self.next_id += 1;
                 self.departed += 1;
@@ -356,9 +386,12 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 accel_mps2: vars.acceleration.unwrap_or(0.0) as f32,
                 powertrain: if petrol { Powertrain::Petrol } else { Powertrain::Electric },
             };
-            let encoded = encode_cobs_frame(&Message::Report(report), &mut self.frame).map_err(|e| format!("{e:?}"))?;
+            t.sequence += 1;
+            let frame = Frame::new(Sender::Vehicle(t.numeric_id), t.sequence, Message::Report(report));
+            let encoded = encode_cobs_frame(&frame, Some(&t.key), &mut self.frame).map_err(|e| format!("{e:?}"))?;
             let len = encoded.len();
-            self.rsu.accept(decode_cobs_frame(&mut self.frame[..len]), now_ms);
+            // Refusals are counted in the RSU's stats; the vehicle is then simply not controlled this step.
+            let _ = self.rsu.accept(decode_cobs_frame(&mut self.frame[..len]), now_ms);
         }
         let collisions = step.collisions.len();
         self.result.collisions += collisions;
@@ -440,6 +473,18 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     /// Closes SUMO (if still running) and hands back what the run measured.
     fn finish(mut self) -> Result<RunResult, String> {
         self.result.wall_s = self.started.elapsed().as_secs_f64();
+        let stats = self.rsu.stats();
+        self.result.reports_accepted = stats.reports;
+        self.result.reports_implausible = stats.rejected_not_fresh
+            + stats.rejected_unknown_path
+            + stats.rejected_implausible
+            + stats.rejected_time_backwards
+            + stats.rejected_jump
+            + stats.rejected_table_full;
+        self.result.auth_failures = stats.rejected_unauthenticated
+            + stats.rejected_tampered
+            + stats.rejected_wrong_key
+            + stats.rejected_replayed;
         if let Some(sumo) = self.sumo.take() {
             sumo.close().map_err(|e| format!("closing SUMO: {e}"))?;
         }

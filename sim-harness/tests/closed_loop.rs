@@ -28,6 +28,10 @@ fn closed_loop_agrees_with_sumo_tripinfo() {
     let result = run(&config, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
     assert_eq!(result.steps, 1200);
     assert!(result.step_records.iter().any(|s| s.advised > 0), "the RSU never advised anything");
+    // Every report went through the real authentication: signed with the vehicle's key, verified by the RSU.
+    assert_eq!(result.auth_failures, 0);
+    assert!(result.reports_accepted > 1000, "{} reports accepted", result.reports_accepted);
+    eprintln!("reports accepted {}, refused as implausible {}", result.reports_accepted, result.reports_implausible);
     let tripinfo = read_tripinfos(&result.tripinfo).expect("tripinfo written");
     let sumo: HashMap<&str, _> = tripinfo.iter().filter(|t| t.arrived()).map(|t| (t.id.as_str(), t)).collect();
     assert!(!result.trips.is_empty());
