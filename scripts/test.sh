@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Every test of the project: formatting and lints, the Rust workspace (unit, property and golden tests),
-# the Python package, and the ARM builds (thumbv7em image, aarch64 tests under qemu-user).
+# the Python package, the ARM builds (thumbv7em image, aarch64 tests under qemu-user), and a bounded
+# fuzz run of each cargo-fuzz target (FUZZ_SECONDS, default 60).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -15,4 +16,6 @@ echo "== pytest model-export"
 .venv/bin/python -m pytest model-export -q
 echo "== ARM: thumbv7em-none-eabihf image and aarch64 tests under qemu"
 scripts/cross.sh
+echo "== fuzz: each cargo-fuzz target for a bounded time (nightly)"
+scripts/fuzz.sh "${FUZZ_SECONDS:-60}"
 echo "all tests passed"
