@@ -229,7 +229,8 @@ pub struct Rsu<'m, P, const N: usize, const E: usize, const T: usize> {
     omega: f32,
     policies: Vec<f32, MAX_POLICIES>,
     peers: Vec<Peer, T>,
-    operator_sequence: Option<u64>,
+    /// Highest operator sequence number accepted (0: none yet; numbers start at 1, as vehicles' do).
+    operator_sequence: u64,
     /// Sequence number of the next advisory.
     sequence: u64,
     accumulator: FrameAccumulator<MAX_COBS_FRAME_LEN>,
@@ -258,7 +259,7 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
             omega,
             policies: presets,
             peers: Vec::new(),
-            operator_sequence: None,
+            operator_sequence: 0,
             sequence: 1,
             accumulator: FrameAccumulator::new(),
             stats: RsuStats::default(),
@@ -336,10 +337,10 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
                 if !decoded.verify(self.keys.operator_key()) {
                     return Err(Rejection::Tampered);
                 }
-                if self.operator_sequence.is_some_and(|last| sequence <= last) {
+                if sequence <= self.operator_sequence {
                     return Err(Rejection::Replayed);
                 }
-                self.operator_sequence = Some(sequence);
+                self.operator_sequence = sequence;
                 self.apply_command(command)
             }
             (Sender::Vehicle(id), message) => {
@@ -1070,6 +1071,22 @@ mod tests {
         let mut sink = SmallLink::new();
         assert_eq!(rsu.tick(&mut *sink, 1000).unwrap().controlled, 1);
         assert_eq!(rsu.graph().nodes()[0].vehicle.s_m, 50.0);
+    }
+
+    #[test]
+    fn sequence_number_zero_is_never_accepted() {
+        let map = paper();
+        let tx = Senders::new();
+        let mut rsu = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        let operator = tx.keys.operator_key().clone();
+        let command =
+            tx.frame_at(0, Sender::Operator, Message::Operator(OperatorCommand::SetOmega(0.1)), Some(&operator));
+        let key = tx.keys.vehicle_key(1);
+        let report = tx.frame_at(0, Sender::Vehicle(1), Message::Report(report(1, 1, 50.0)), Some(&key));
+        for frame in [command, report] {
+            assert_eq!(rsu.accept(decode_cobs_frame_copy(&frame).as_result(), 1000), Err(Rejection::Replayed));
+        }
+        assert_eq!(rsu.omega(), 0.5);
     }
 
     #[test]
