@@ -8,13 +8,15 @@
 //! truncation; a forgery still needs ~2¹²⁸ tries, one frame per try over the radio).
 //!
 //! Why a MAC and not Ed25519 signatures in the spirit of IEEE 1609.2: an RSU at `N_MAX` = 32 vehicles and
-//! 10 Hz verifies 320 frames per second, and 200 in a flooded tick. One HMAC over a report costs about 7
-//! SHA-256 compressions (2 to derive `k_v` from the cached master state, 5 for the tag): ≈ 1.5 µs on the
-//! host (`cargo bench -p rsu-runtime --features std --bench tick`). An Ed25519 verification is a double
-//! scalar multiplication: ≈ 36 µs on the same host (ed25519-dalek 2, measured once outside the tree), i.e.
-//! ~25× the MAC, and published Cortex-M4/M7 figures are in the millions of cycles (several ms at 480 MHz)
-//! per verification, which would eat the 100 ms tick at 200 frames. The price of a MAC is that the RSU's
-//! master key can forge any vehicle's reports: the RSU must be trusted (it is: its output moves the cars).
+//! 10 Hz verifies 320 frames per second, and 200 in a flooded tick. Checking a report costs 7 SHA-256
+//! compressions (2 to derive `k_v` from the cached master state, 5 for the tag), measured at 0.37 µs on
+//! the x86-64 host (`cargo bench -p rsu-runtime --bench tick`, `auth/*`). An Ed25519 verification is a
+//! double scalar multiplication: 71 µs on the same host (ed25519-dalek 2, measured once outside the tree),
+//! ~190× the MAC. On a Cortex-M7 the MAC is tens of µs per report (*estimate*: software SHA-256 at a few
+//! thousand cycles per block, 480 MHz), about 1 ms of the 100 ms tick at 32 vehicles; Ed25519 verification
+//! on Cortex-M4/M7 class cores is in the millions of cycles (*estimate*: several ms each at 480 MHz), which
+//! would not fit 32, let alone 200, verifications in a tick. The price of a MAC is that the RSU's master
+//! key can forge any vehicle's reports: the RSU must be trusted (it is: its output moves the cars).
 //!
 //! Keys are configuration: [`KeySet::from_bytes`] reads the 64-byte key file format, [`KeySet::derive`]
 //! expands a secret (simulation runs derive theirs from the run seed). No key is in this crate's source.
