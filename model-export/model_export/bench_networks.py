@@ -1,19 +1,18 @@
-"""Timings of the packed training pass on 2 CPU threads: is a TD3 update fast enough for the training budget?
+"""Timings of the trainer's TD3 update on 1 CPU thread (as train.py runs): does it fit the training budget?
 
-    python -m model_export.bench_networks [--batch 256] [--repeats 30] [--threads 2]
+    python -m model_export.bench_networks [--batch 256] [--repeats 30] [--threads 1]
 
-300k TD3 updates in about an hour means ≈ 10 ms per update. Two graph sizes, batch 256 each:
+300k TD3 updates (each with two pack() calls, s and s') in about an hour means
+≤ 11 ms per learning step. Two graph sizes, batch 256 each:
 - reference: the authors' scenario (4 vehicles, one per approach, 8–12 directed edges, mostly crossing);
 - paper: ~20 vehicles, ~150–250 edges (a busy junction: crossing pairs both ways, same-lane leader → follower).
 Every row is the median over repeats, after warm-up, with the fastest repeat beside it: on a shared machine the
-median absorbs other processes' load (2 threads suffer most: each parallel op waits for its slower thread),
-the minimum is closer to what a quiet machine gives.
+median absorbs other processes' load, the minimum is closer to what a quiet machine gives.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -22,16 +21,11 @@ import numpy as np
 import torch
 
 from model_export import contract
-from model_export.graphs import EDGE_DTYPE, CompactGraph, PackedBatch, pack
-from model_export.networks import Actor, TwinCritic
+from model_export.graphs import EDGE_DTYPE, CompactGraph, pack
+from model_export.replay import Batch
+from model_export.td3 import TD3, TD3Config
 
-# TD3 constants of the reference implementation (shared/reference-implementation.md, section 12.1).
-GAMMA = 0.99
-TAU = 0.005
-POLICY_NOISE = 0.2
-NOISE_CLIP = 0.5
-LEARNING_RATE = 3e-4
-BUDGET_MS = 10.0
+BUDGET_MS = 11.0
 
 
 def _graph(rng: np.random.Generator, lanes: np.ndarray, electric: np.ndarray, crossing_pairs: int,
@@ -97,93 +91,40 @@ def timing_ms(step: Callable[[], object], repeats: int, warmup: int = 3) -> tupl
     return 1e3 * statistics.median(times), 1e3 * min(times)
 
 
-class Td3:
-    """Just enough TD3 to time one update the way training will run it."""
-
-    def __init__(self) -> None:
-        self.actor = Actor()
-        self.critic = TwinCritic()
-        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_optimiser = torch.optim.Adam(self.actor.parameters(), lr=LEARNING_RATE)
-        self.critic_optimiser = torch.optim.Adam(self.critic.parameters(), lr=LEARNING_RATE)
-        self.actor_parameters = list(self.actor.parameters())
-
-    def target(self, next_batch: PackedBatch, reward: torch.Tensor, not_done: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            next_action = self.actor_target.forward_packed(next_batch)
-            noise = (torch.randn_like(next_action) * POLICY_NOISE).clamp(-NOISE_CLIP, NOISE_CLIP)
-            next_action = (next_action + noise).clamp(self.actor.a_min, self.actor.a_max)
-            q1, q2 = self.critic_target(next_batch, next_action)
-            return reward + not_done * GAMMA * torch.minimum(q1, q2)
-
-    def critic_step(self, batch: PackedBatch, action: torch.Tensor, y: torch.Tensor) -> None:
-        q1, q2 = self.critic(batch, action)
-        loss = torch.nn.functional.mse_loss(q1, y) + torch.nn.functional.mse_loss(q2, y)
-        self.critic_optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        self.critic_optimiser.step()
-
-    def actor_step(self, batch: PackedBatch) -> None:
-        loss = -self.critic.q1(batch, self.actor.forward_packed(batch)).mean()
-        # autograd.grad on the actor's parameters only: the backward still runs through Q1 to the actions but
-        # skips Q1's weight gradients, which the actor update would throw away.
-        grads = torch.autograd.grad(loss, self.actor_parameters)
-        for parameter, grad in zip(self.actor_parameters, grads):
-            parameter.grad = grad
-        self.actor_optimiser.step()
-
-    def polyak(self) -> None:
-        with torch.no_grad():
-            for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-                torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), TAU)
-
-
 def bench(name: str, graphs: Sequence[CompactGraph], next_graphs: Sequence[CompactGraph],
           repeats: int) -> dict[str, tuple[float, float]]:
-    torch.manual_seed(0)
-    td3 = Td3()
-    batch, next_batch = pack(graphs), pack(next_graphs)
+    """The trainer's own update (`TD3.update`) on one fixed batch; the policy delay is steered by the counter."""
+    agent = TD3(TD3Config(batch_size=len(graphs)), seed=0)
     rng = torch.Generator().manual_seed(0)
-    action = (torch.rand(batch.num_nodes, generator=rng) * 10 - 5)
-    reward = torch.randn(batch.num_graphs, generator=rng)
-    not_done = torch.ones(batch.num_graphs)
-    y = td3.target(next_batch, reward, not_done)
-
-    def critic_forward_backward() -> None:
-        q1, q2 = td3.critic(batch, action)
-        (q1.square().mean() + q2.square().mean()).backward()
+    states = pack(graphs)
+    batch = Batch(states=states, actions=torch.rand(states.num_nodes, generator=rng) * 10 - 5,
+                  rewards=torch.randn(len(graphs), generator=rng), next_states=pack(next_graphs),
+                  terminals=torch.zeros(len(graphs)), omegas=states.omega[:, 0])
 
     def actor_forward() -> None:
         with torch.no_grad():
-            td3.actor.forward_packed(batch)
+            agent.actor.forward_packed(batch.states)
 
     def update(with_actor: bool) -> Callable[[], None]:
         def step() -> None:
-            target = td3.target(next_batch, reward, not_done)
-            td3.critic_step(batch, action, target)
-            if with_actor:
-                td3.actor_step(batch)
-                td3.polyak()
+            agent.critic_updates = 1 if with_actor else 0  # the next update is the policy-delay one or not
+            agent.update(batch)
         return step
 
     rows = {
         "pack (256 graphs)": timing_ms(lambda: pack(graphs), repeats),
         "actor forward (no grad)": timing_ms(actor_forward, repeats),
-        "critic forward+backward": timing_ms(critic_forward_backward, repeats),
-        "  target (actor'+critic' fwd)": timing_ms(lambda: td3.target(next_batch, reward, not_done), repeats),
-        "  critic step (fwd+bwd+Adam)": timing_ms(lambda: td3.critic_step(batch, action, y), repeats),
-        "  actor step (fwd+Q1 bwd+Adam)": timing_ms(lambda: td3.actor_step(batch), repeats),
-        "  polyak (both targets)": timing_ms(td3.polyak, repeats),
+        "  TD target (actor' + critic' fwd)": timing_ms(lambda: agent.td_target(batch), repeats),
         "update, critic only": timing_ms(update(False), repeats),
         "update, critic + actor + polyak": timing_ms(update(True), repeats),
     }
-    delayed = tuple(0.5 * (c + a) for c, a in zip(rows["update, critic only"], rows["update, critic + actor + polyak"]))
+    critic_only, with_actor = rows["update, critic only"], rows["update, critic + actor + polyak"]
+    rows["  actor step + polyak (difference)"] = tuple(a - c for c, a in zip(critic_only, with_actor))
+    delayed = tuple(0.5 * (c + a) for c, a in zip(critic_only, with_actor))
     rows["update, policy delay 2 (mean)"] = delayed
     rows["  + 2 × pack (s and s')"] = tuple(d + 2 * p for d, p in zip(delayed, rows["pack (256 graphs)"]))
-    sizes = (f"{name}: V={batch.num_nodes}, E={batch.num_edges}, P={batch.num_pairs} "
-             f"({batch.num_edges / max(len(graphs), 1):.1f} edges/graph)")
-    print(sizes)
+    print(f"{name}: V={states.num_nodes}, E={states.num_edges}, P={states.num_pairs} "
+          f"({states.num_edges / max(len(graphs), 1):.1f} edges/graph)")
     return rows
 
 
@@ -191,7 +132,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)

@@ -7,9 +7,8 @@ carries and checks them. The dense tensor contract of `onnx/README.md` follows f
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -91,62 +90,99 @@ class CompactGraph:
 #
 # A training step runs the networks on 256 variable-size graphs at once. Padding them to N_MAX would multiply the
 # work by up to (N_MAX / n)², so the batch is packed instead: the graphs' nodes and edges concatenated, with every
-# gather / scatter of the message passing expressed as a sparse matrix built once per batch here. Sparse CSR
-# products (with the transpose precomputed for the backward pass) measured 3–8× faster on 2 CPU cores than
-# index_select + index_add_, whose CPU kernels loop over the index one row at a time.
+# gather / scatter of the message passing expressed as a sparse matrix built once per batch here. The product
+# runs as an EmbeddingBag (a weighted sum of the rows a CSR row names): on one CPU thread it measured 4–7× faster
+# than torch.sparse.mm on the same CSR matrix (which zero-fills and copies its result) and far faster than
+# index_select + index_add_; the backward is the same kernel on the precomputed transpose.
+
+
+@dataclass(frozen=True)
+class CsrIndex:
+    """A CSR matrix as EmbeddingBag's arguments: row i sums `weights[k] · x[indices[k]]` for k in offsets[i:i+2]."""
+
+    offsets: torch.Tensor  # [rows + 1] int64
+    indices: torch.Tensor  # [nnz] int64, sorted within each row
+    weights: torch.Tensor | None  # [nnz] f32, or None for all ones (skips the multiply)
+    shape: tuple[int, int]
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        """x [cols, K] (contiguous) -> [rows, K]."""
+        return torch.embedding_bag(x, self.indices, self.offsets, False, 0, False, self.weights, True, None)[0]
+
+    def stacked(self, heads: int) -> CsrIndex:
+        """The block-diagonal matrix diag(A, …, A) of `heads` blocks: it maps [heads·cols, K] to [heads·rows, K],
+        i.e. applies A to every head of a contiguous [heads, cols, K] tensor viewed as 2-d, without a copy."""
+        rows, cols = self.shape
+        nnz = self.indices.shape[0]
+        shift = torch.arange(heads, dtype=torch.int64).unsqueeze(1)
+        offsets = torch.cat([(self.offsets[:-1] + shift * nnz).reshape(-1), self.offsets.new_tensor([heads * nnz])])
+        indices = (self.indices + shift * cols).reshape(-1)
+        weights = None if self.weights is None else self.weights.repeat(heads)
+        return CsrIndex(offsets, indices, weights, (heads * rows, heads * cols))
+
+    def to_dense(self) -> torch.Tensor:
+        """The matrix [rows, cols] (tests)."""
+        rows, cols = self.shape
+        values = torch.ones(self.indices.shape[0]) if self.weights is None else self.weights
+        dense = torch.zeros(rows, cols)
+        row_of = torch.repeat_interleave(torch.arange(rows), self.offsets.diff())
+        dense[row_of, self.indices] = values
+        return dense
 
 
 class _SparseProduct(torch.autograd.Function):
-    """y = A x with dx = Aᵀ g, Aᵀ given explicitly (torch would otherwise transpose A on every backward)."""
+    """y = A x with dx = Aᵀ g, Aᵀ given explicitly (its CSR form is needed for the backward's EmbeddingBag)."""
 
     @staticmethod
-    def forward(ctx: Any, matrix: torch.Tensor, transpose: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: Any, matrix: CsrIndex, transpose: CsrIndex, x: torch.Tensor) -> torch.Tensor:
         ctx.transpose = transpose
-        return torch.sparse.mm(matrix, x)
+        return matrix.apply(x)
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[None, None, torch.Tensor]:
-        return None, None, torch.sparse.mm(ctx.transpose, grad)
+        return None, None, ctx.transpose.apply(grad.contiguous())
 
 
 @dataclass(frozen=True)
 class SparseMap:
-    """A fixed linear map between index spaces (gather, scatter-add or mean) as a CSR matrix and its transpose."""
+    """A fixed linear map between index spaces (gather, scatter-add or mean) and its transpose, both CSR."""
 
-    matrix: torch.Tensor  # [rows, cols], sparse CSR, column indices sorted within each row
-    transpose: torch.Tensor  # [cols, rows], sparse CSR
+    matrix: CsrIndex  # [rows, cols]
+    transpose: CsrIndex  # [cols, rows]
+    # Block-diagonal copies per head count, built on first use (the twin critic applies every map to 2 heads).
+    _stacked: dict[int, tuple[CsrIndex, CsrIndex]] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
-        rows, cols = self.matrix.shape
-        return int(rows), int(cols)
+        return self.matrix.shape
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
-        """x [cols, K] -> [rows, K], differentiable in x."""
-        if x.shape[0] != self.shape[1]:
+        """x [cols, K] -> [rows, K], or x [H, cols, K] -> [H, rows, K] (the map on each head); differentiable."""
+        rows, cols = self.shape
+        if x.shape[-2] != cols or x.dim() not in (2, 3):
             raise ValueError(f"SparseMap {list(self.shape)} applied to {list(x.shape)}")
-        return _SparseProduct.apply(self.matrix, self.transpose, x)
+        if x.dim() == 2:
+            return _SparseProduct.apply(self.matrix, self.transpose, x.contiguous())
+        heads = x.shape[0]
+        if heads not in self._stacked:
+            self._stacked[heads] = (self.matrix.stacked(heads), self.transpose.stacked(heads))
+        matrix, transpose = self._stacked[heads]
+        flat = _SparseProduct.apply(matrix, transpose, x.contiguous().view(heads * cols, x.shape[-1]))
+        return flat.view(heads, rows, x.shape[-1])
 
 
-def _csr(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape: tuple[int, int]) -> torch.Tensor:
+def _csr(rows: np.ndarray, cols: np.ndarray, values: np.ndarray | None, shape: tuple[int, int]) -> CsrIndex:
     """CSR matrix from entries already sorted by (row, col); duplicates are not allowed (the caller's order)."""
     crow = np.zeros(shape[0] + 1, np.int64)
     np.cumsum(np.bincount(rows, minlength=shape[0]), out=crow[1:])
-    with warnings.catch_warnings():
-        # torch calls CSR support "beta"; the few operations used here are covered by test_packed.
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta state")
-        # The invariants hold by construction (test_packed checks them); checking them would cost every step.
-        return torch.sparse_csr_tensor(torch.from_numpy(crow), torch.from_numpy(cols),
-                                       torch.from_numpy(values), shape, check_invariants=False)
+    return _csr_from_offsets(crow, cols, values, shape)
 
 
-def _sparse_map(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape: tuple[int, int],
-                transpose_order: np.ndarray) -> SparseMap:
-    """Entries sorted by (row, col), and the permutation that sorts them by (col, row) for the transpose."""
-    return SparseMap(
-        _csr(rows, cols, values, shape),
-        _csr(cols[transpose_order], rows[transpose_order], values[transpose_order], (shape[1], shape[0])),
-    )
+def _csr_from_offsets(crow: np.ndarray, cols: np.ndarray, values: np.ndarray | None,
+                      shape: tuple[int, int]) -> CsrIndex:
+    return CsrIndex(torch.from_numpy(crow), torch.from_numpy(np.ascontiguousarray(cols, np.int64)),
+                    None if values is None else torch.from_numpy(np.ascontiguousarray(values, np.float32)),
+                    (int(shape[0]), int(shape[1])))
 
 
 @dataclass(frozen=True)
@@ -165,6 +201,7 @@ class PackedBatch:
     edge_rel: torch.Tensor  # [E] int64
     edge_feat: torch.Tensor  # [E, 2] f32
     omega: torch.Tensor  # [G, 1] f32
+    omega_pair: torch.Tensor  # [G, 2] f32: [ω, 1 − ω], the ω encoder's input (built once, not per pass)
     edge_pair: torch.Tensor  # [E] int64: the pair edge e feeds
     pair_target: torch.Tensor  # [P] int64, pairs ordered by (relation, target)
     pair_relation: torch.Tensor  # [P] int64, non-decreasing
@@ -190,13 +227,16 @@ class PackedBatch:
 
 
 _NO_NODES = np.zeros((0, contract.NODE_FEATURES), np.float32)
-_NO_EDGES = np.zeros(0, EDGE_DTYPE)
+# Edges are concatenated as opaque 11-byte records: numpy's concatenate of a structured dtype with a subarray
+# field copies field by field and measured 8× slower than the same bytes as np.void.
+_EDGE_RECORD = np.dtype((np.void, EDGE_DTYPE.itemsize))
+_NO_EDGES = np.zeros(0, _EDGE_RECORD)
 
 
 def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
     """Concatenate graphs (already validated: `CompactGraph.validate`) into one PackedBatch.
 
-    Runs once per training step and per batch, so it is pure numpy over the concatenated arrays; the only
+    Runs twice per training step (s and s'), so it is pure numpy over the concatenated arrays; the only
     per-graph Python work is collecting the arrays. Graphs with no nodes are allowed.
     """
     num_graphs = len(graphs)
@@ -205,7 +245,7 @@ def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
     edge_counts = np.fromiter((g.edges.shape[0] for g in graphs), np.int64, num_graphs)
     # The empty leading arrays make a batch of no graphs (or no edges) work without a special case.
     nodes = np.concatenate([_NO_NODES, *(g.nodes for g in graphs)])
-    edges = np.concatenate([_NO_EDGES, *(g.edges for g in graphs)])
+    edges = np.concatenate([_NO_EDGES, *(g.edges.view(_EDGE_RECORD) for g in graphs)]).view(EDGE_DTYPE)
     num_nodes, num_edges = nodes.shape[0], edges.shape[0]
     node_offsets = np.zeros(num_graphs + 1, np.int64)
     np.cumsum(node_counts, out=node_offsets[1:])
@@ -230,31 +270,37 @@ def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
     relation_offsets = np.zeros(relations + 1, np.int64)
     np.cumsum(np.bincount(pair_relation, minlength=relations), out=relation_offsets[1:])
     inv_degree = (1.0 / degree).astype(np.float32)
+    pair_offsets = np.zeros(num_pairs + 1, np.int64)  # CSR row starts of every [P, ·] map over edges
+    np.cumsum(degree, out=pair_offsets[1:])
 
     # CSR needs sorted column indices within a row (the product was over 10× slower without), hence (pair, source).
+    # The keys are unique (one edge per ordered vehicle pair), so the faster unstable sort gives the same order.
     edge_pair = pair_of_key[key]
-    order = np.argsort(edge_pair * max(num_nodes, 1) + src, kind="stable")
+    order = np.argsort(edge_pair * max(num_nodes, 1) + src)
     src, dst, rel, edge_pair = src[order], dst[order], rel[order], edge_pair[order]
     edge_feat = np.ascontiguousarray(edges["feat"][order])
     edge_weight = inv_degree[edge_pair]
     edge_ids = np.arange(num_edges, dtype=np.int64)
-    pair_ids = np.arange(num_pairs, dtype=np.int64)
-    node_ids = np.arange(num_nodes, dtype=np.int64)
+    node_ids = np.arange(num_nodes + 1, dtype=np.int64)  # also the offsets of a map with one entry per node row
 
-    source_mean = _sparse_map(edge_pair, src, edge_weight, (num_pairs, num_nodes),
-                              np.argsort(src * max(num_pairs, 1) + edge_pair, kind="stable"))
-    edge_mean = _sparse_map(edge_pair, edge_ids, edge_weight, (num_pairs, num_edges), edge_ids)
+    by_source = np.argsort(src * max(num_pairs, 1) + edge_pair)  # unique keys again
+    source_mean = SparseMap(_csr_from_offsets(pair_offsets, src, edge_weight, (num_pairs, num_nodes)),
+                            _csr(src[by_source], edge_pair[by_source], edge_weight[by_source],
+                                 (num_nodes, num_pairs)))
+    edge_mean = SparseMap(_csr_from_offsets(pair_offsets, edge_ids, edge_weight, (num_pairs, num_edges)),
+                          _csr_from_offsets(np.arange(num_edges + 1, dtype=np.int64), edge_pair, edge_weight,
+                                            (num_edges, num_pairs)))
     by_target = np.argsort(pair_target, kind="stable")
-    pair_to_target = SparseMap(
-        _csr(pair_target[by_target], pair_ids[by_target], np.ones(num_pairs, np.float32), (num_nodes, num_pairs)),
-        _csr(pair_ids, pair_target, np.ones(num_pairs, np.float32), (num_pairs, num_nodes)),
-    )
-    inv_count = (1.0 / np.maximum(node_counts, 1)).astype(np.float32)
-    ones = np.ones(num_nodes, np.float32)
-    graph_mean = SparseMap(_csr(graph_index, node_ids, inv_count[graph_index], (num_graphs, num_nodes)),
-                           _csr(node_ids, graph_index, inv_count[graph_index], (num_nodes, num_graphs)))
-    graph_broadcast = SparseMap(_csr(node_ids, graph_index, ones, (num_nodes, num_graphs)),
-                                _csr(graph_index, node_ids, ones, (num_graphs, num_nodes)))
+    pair_to_target = SparseMap(_csr(pair_target[by_target], by_target, None, (num_nodes, num_pairs)),
+                               _csr_from_offsets(np.arange(num_pairs + 1, dtype=np.int64), pair_target, None,
+                                                 (num_pairs, num_nodes)))
+    # The graph maps share their index arrays: [G, V] rows are the graphs' node ranges, [V, G] one entry per node.
+    node_rows = _csr_from_offsets(node_ids, graph_index, None, (num_nodes, num_graphs))
+    graph_rows = _csr_from_offsets(node_offsets, node_ids[:-1], None, (num_graphs, num_nodes))
+    inv_count = torch.from_numpy((1.0 / np.maximum(node_counts, 1)).astype(np.float32)[graph_index])
+    graph_mean = SparseMap(CsrIndex(graph_rows.offsets, graph_rows.indices, inv_count, graph_rows.shape),
+                           CsrIndex(node_rows.offsets, node_rows.indices, inv_count, node_rows.shape))
+    graph_broadcast = SparseMap(node_rows, graph_rows)
 
     omega = np.fromiter((g.omega for g in graphs), np.float32, num_graphs).reshape(num_graphs, 1)
     return PackedBatch(
@@ -266,6 +312,7 @@ def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
         edge_rel=torch.from_numpy(rel),
         edge_feat=torch.from_numpy(edge_feat),
         omega=torch.from_numpy(omega),
+        omega_pair=torch.from_numpy(np.concatenate([omega, 1.0 - omega], axis=1)),
         edge_pair=torch.from_numpy(edge_pair),
         pair_target=torch.from_numpy(pair_target),
         pair_relation=torch.from_numpy(pair_relation),

@@ -13,13 +13,15 @@ the parameters and the arithmetic unchanged:
 2. *combination*: `RelationalConv.combine` applies the self/root weight and the per-relation weights to those
    means. The linear map commutes with the mean, which is why mean (not max) aggregation was chosen.
 
-The packed pass (`GraphTrunk.packed_output`, training) works on a `PackedBatch`: the means exist only for the
-non-empty (target, relation) pairs, so its cost follows the real edges, never V·R or N_MAX².
+The packed pass (`trunk_packed`, training; the twin critic runs both heads in it at once) works on a
+`PackedBatch`: the means exist only for the non-empty (target, relation) pairs, so its cost follows the real
+edges, never V·R or N_MAX².
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import torch
 import torch.nn.functional as F
@@ -127,22 +129,6 @@ class RelationalConv(nn.Module):
         per_relation = torch.matmul(relation_means, self.relation_weight.transpose(-1, -2))  # [..., R, V, out]
         return F.relu(F.linear(x, self.self_weight_param) + per_relation.sum(dim=-3) + self.bias)
 
-    def combine_packed(self, x: torch.Tensor, pair_means: torch.Tensor, batch: PackedBatch) -> torch.Tensor:
-        """`combine` on a packed batch: x [V, in], pair_means [P, message] (the non-empty means only) -> [V, out].
-
-        Pairs are grouped by relation, so W_r is one matrix product over a contiguous block of rows; summing the
-        products onto their targets gives Σ_r W_r mean_r, where an absent pair is the dense pass's zero mean.
-        """
-        offsets = batch.relation_offsets
-        sizes = [offsets[r + 1] - offsets[r] for r in range(self.relations)]
-        # split/unbind rather than slicing/indexing: their backward is one cat/stack, where each slice's or
-        # index's backward would allocate and fill a zero tensor of the full size (R of them per layer).
-        blocks = [block.matmul(weight.transpose(0, 1))
-                  for block, weight, size in zip(pair_means.split(sizes), self.relation_weight.unbind(0), sizes)
-                  if size > 0]
-        per_pair = torch.cat(blocks) if blocks else x.new_zeros(0, self.out_features)  # [P, out]
-        return F.relu(F.linear(x, self.self_weight_param) + batch.pair_to_target.apply(per_pair) + self.bias)
-
 
 class GraphTrunk(nn.Module):
     """Encoders, RGCN⁺, RGCN, FF head on [h2 ‖ o] and a linear decoder to one scalar per node.
@@ -167,21 +153,67 @@ class GraphTrunk(nn.Module):
         self.decoder = _init_linear(nn.Linear(hidden, 1), decoder_gain)
 
     def packed_output(self, batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
-        """The decoder's output per node on a packed batch: node_input [V, in] -> [V] (before any squashing).
+        """The decoder's output per node on a packed batch: node_input [V, in] -> [V] (before any squashing)."""
+        return trunk_packed(dict(self.named_parameters()), batch, node_input)
 
-        The same arithmetic as the dense pass, with the adjacency matmuls replaced by the batch's sparse maps.
-        """
-        nodes = F.relu(self.node_encoder(node_input))  # [V, H]
-        edges = F.relu(self.edge_encoder(batch.edge_feat))  # [E, Eh]
-        omega_code = F.relu(self.omega_encoder(torch.cat([batch.omega, 1.0 - batch.omega], dim=-1)))  # [G, H]
-        messages1 = torch.cat([batch.source_mean.apply(nodes), batch.edge_mean.apply(edges)], dim=-1)  # [P, H+Eh]
-        h1 = self.conv1.combine_packed(nodes, messages1, batch)
-        h2 = self.conv2.combine_packed(h1, batch.source_mean.apply(h1), batch)
-        # The ω half of the FF layer once per graph, then broadcast to its nodes (as head_on_vehicles does).
-        weight = self.head.weight
-        omega_part = F.linear(omega_code, weight[:, self.hidden:], self.head.bias)  # [G, H]
-        z = F.relu(F.linear(h2, weight[:, :self.hidden]) + batch.graph_broadcast.apply(omega_part))
-        return self.decoder(z).squeeze(-1)
+
+def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """x [..., N, in] -> [..., N, out] for weight [..., out, in] and bias [..., out]; a leading head axis of the
+    parameters broadcasts (an x without one is shared by every head). One fused GEMM + bias either way."""
+    if weight.dim() == 2:
+        return F.linear(x, weight, bias)
+    weight_t = weight.transpose(-1, -2)
+    if bias is None:
+        return torch.matmul(x, weight_t)
+    return torch.baddbmm(bias.unsqueeze(-2), x.expand(weight.shape[0], *x.shape[-2:]), weight_t)
+
+
+def _combine_packed(x: torch.Tensor, pair_means: torch.Tensor, batch: PackedBatch, self_weight: torch.Tensor,
+                    relation_weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """`RelationalConv.combine` on a packed batch: x [..., V, in], pair_means [..., P, message] (the non-empty
+    means only), relation_weight [..., R, out, message] -> [..., V, out].
+
+    Pairs are grouped by relation, so W_r is one matrix product over a contiguous block of rows (one batched
+    product for all heads); summing the products onto their targets gives Σ_r W_r mean_r, where an absent pair
+    is the dense pass's zero mean.
+    """
+    offsets = batch.relation_offsets
+    sizes = [offsets[r + 1] - offsets[r] for r in range(len(offsets) - 1)]
+    # split/unbind rather than slicing/indexing: their backward is one cat/stack, where each slice's or
+    # index's backward would allocate and fill a zero tensor of the full size (R of them per layer).
+    blocks = [torch.matmul(block, weight.transpose(-1, -2))
+              for block, weight, size in zip(pair_means.split(sizes, dim=-2), relation_weight.unbind(-3), sizes)
+              if size > 0]
+    if blocks:
+        per_pair = torch.cat(blocks, dim=-2)  # [..., P, out]
+    else:
+        per_pair = pair_means.new_zeros(*pair_means.shape[:-1], relation_weight.shape[-2])
+    return F.relu(_linear(x, self_weight, bias) + batch.pair_to_target.apply(per_pair))
+
+
+def trunk_packed(params: Mapping[str, torch.Tensor], batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
+    """GraphTrunk's packed pass on explicit parameters (named as GraphTrunk's `named_parameters`).
+
+    The one implementation of the packed arithmetic: the actor calls it with its own parameters, the twin critic
+    with parameters stacked on a leading head axis, computing every head in one pass (each op runs once for
+    both heads: the update is bound by per-op overhead, not arithmetic). node_input [V, in] (shared by the
+    heads) -> [V], or [H, V] with H heads. The same arithmetic as the dense pass, with the adjacency matmuls
+    replaced by the batch's sparse maps.
+    """
+    hidden = params["node_encoder.weight"].shape[-2]
+    nodes = F.relu(_linear(node_input, params["node_encoder.weight"], params["node_encoder.bias"]))  # [.., V, H]
+    edges = F.relu(_linear(batch.edge_feat, params["edge_encoder.weight"], params["edge_encoder.bias"]))
+    omega_code = F.relu(_linear(batch.omega_pair, params["omega_encoder.weight"], params["omega_encoder.bias"]))
+    messages1 = torch.cat([batch.source_mean.apply(nodes), batch.edge_mean.apply(edges)], dim=-1)  # [.., P, H+Eh]
+    h1 = _combine_packed(nodes, messages1, batch, params["conv1.self_weight"], params["conv1.relation_weight"],
+                         params["conv1.bias"])
+    h2 = _combine_packed(h1, batch.source_mean.apply(h1), batch, params["conv2.root_weight"],
+                         params["conv2.relation_weight"], params["conv2.bias"])
+    # The ω half of the FF layer once per graph, then broadcast to its nodes (as head_on_vehicles does).
+    weight = params["head.weight"]
+    omega_part = _linear(omega_code, weight[..., hidden:], params["head.bias"])  # [.., G, H]
+    z = F.relu(_linear(h2, weight[..., :hidden]) + batch.graph_broadcast.apply(omega_part))
+    return _linear(z, params["decoder.weight"], params["decoder.bias"]).squeeze(-1)
 
 
 class Actor(GraphTrunk):
@@ -286,9 +318,12 @@ class Actor(GraphTrunk):
 class TwinCritic(nn.Module):
     """TD3's two Q heads, Q(s, a, ω) = mean over the graph's nodes of a per-node q_i (0 for an empty graph).
 
-    Each head is a GraphTrunk of its own on [x_i ‖ a_i / a_scale]; a_scale = max(|a_min|, |a_max|) puts the
-    action on the node features' scale. Packed only: the critic is never exported.
+    Each head is a GraphTrunk on [x_i ‖ a_i / a_scale]; a_scale = max(|a_min|, |a_max|) puts the action on the
+    node features' scale. The two heads' parameters are stored stacked, [2, ...] under GraphTrunk's names (dots
+    as underscores), so that both heads run in one pass. Packed only: the critic is never exported.
     """
+
+    heads = 2
 
     def __init__(self, a_min: float = contract.A_MIN, a_max: float = contract.A_MAX,
                  hidden: int = contract.HIDDEN, edge_hidden: int = contract.EDGE_HIDDEN,
@@ -297,26 +332,38 @@ class TwinCritic(nn.Module):
         if not a_min < a_max:
             raise ValueError(f"need a_min < a_max, got a_min={a_min}, a_max={a_max}")
         self.a_scale = max(abs(float(a_min)), abs(float(a_max)))
+        # Two independently initialised trunks, as two separate heads would be; only their storage is shared.
         # Decoder gain 1: q is linear, unlike the actor's output there is no tanh to keep off saturation.
-        self.heads = nn.ModuleList(
-            GraphTrunk(contract.NODE_FEATURES + 1, hidden, edge_hidden, relations, decoder_gain=1.0)
-            for _ in range(2)
-        )
+        trunks = [GraphTrunk(contract.NODE_FEATURES + 1, hidden, edge_hidden, relations, decoder_gain=1.0)
+                  for _ in range(self.heads)]
+        self._names = [name for name, _ in trunks[0].named_parameters()]
+        self.stacked = nn.ParameterDict({
+            name.replace(".", "_"): nn.Parameter(torch.stack([trunk.get_parameter(name).detach() for trunk in trunks]))
+            for name in self._names
+        })
+
+    def parameters_by_name(self) -> dict[str, torch.Tensor]:
+        """The stacked parameters [2, ...] under GraphTrunk's names (what `trunk_packed` takes)."""
+        return {name: self.stacked[name.replace(".", "_")] for name in self._names}
+
+    def head(self, index: int) -> dict[str, torch.Tensor]:
+        """One head's parameters (views of the stacked ones) under GraphTrunk's names."""
+        return {name: parameter[index] for name, parameter in self.parameters_by_name().items()}
 
     def _node_input(self, batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
         if tuple(actions.shape) != (batch.num_nodes,):
             raise ValueError(f"actions: expected shape [{batch.num_nodes}], got {list(actions.shape)}")
         return torch.cat([batch.nodes, (actions / self.a_scale).unsqueeze(-1)], dim=-1)  # [V, 5]
 
-    def _q(self, head: GraphTrunk, batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
-        per_node = head.packed_output(batch, node_input)  # [V]
-        return batch.graph_mean.apply(per_node.unsqueeze(-1)).squeeze(-1)  # [G]
+    def _q(self, params: Mapping[str, torch.Tensor], batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
+        per_node = trunk_packed(params, batch, self._node_input(batch, actions))  # [.., V]
+        return batch.graph_mean.apply(per_node.unsqueeze(-1)).squeeze(-1)  # [.., G]
 
     def forward(self, batch: PackedBatch, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """actions [V] -> (Q1 [G], Q2 [G])."""
-        node_input = self._node_input(batch, actions)
-        return self._q(self.heads[0], batch, node_input), self._q(self.heads[1], batch, node_input)
+        """actions [V] -> (Q1 [G], Q2 [G]), both heads in one pass."""
+        q1, q2 = self._q(self.parameters_by_name(), batch, actions).unbind(0)
+        return q1, q2
 
     def q1(self, batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
         """Q1 alone [G] (the actor loss needs only the first head)."""
-        return self._q(self.heads[0], batch, self._node_input(batch, actions))
+        return self._q(self.head(0), batch, actions)

@@ -11,7 +11,7 @@ import torch
 from conftest import run_actor
 from model_export import contract
 from model_export.graphs import EDGE_DTYPE, CompactGraph, PackedBatch, pack
-from model_export.networks import Actor, TwinCritic
+from model_export.networks import Actor, GraphTrunk, TwinCritic, trunk_packed
 from model_export.scenes import Scene, load_scenes, random_scene
 
 GOLDEN_SCENES = Path(__file__).resolve().parents[2] / "onnx" / "golden" / "scenes.json"
@@ -150,6 +150,11 @@ def test_sparse_maps_match_their_transposes(rng: np.random.Generator) -> None:
         sparse_map = getattr(batch, name)
         np.testing.assert_array_equal(sparse_map.transpose.to_dense().numpy(),
                                       sparse_map.matrix.to_dense().numpy().T, err_msg=name)
+        # The per-head (block-diagonal) form applies the map to each head of a stacked input.
+        x = torch.from_numpy(rng.normal(size=(3, sparse_map.shape[1], 5)).astype(np.float32))
+        stacked = sparse_map.apply(x)
+        for h in range(3):
+            torch.testing.assert_close(stacked[h], sparse_map.apply(x[h]), rtol=0, atol=1e-6, msg=name)
 
 
 def test_padding_never_changes_real_vehicles(actor: Actor, rng: np.random.Generator) -> None:
@@ -204,7 +209,8 @@ def test_critic_shapes_and_heads_differ(critic: TwinCritic, rng: np.random.Gener
         q1, q2 = critic(batch, actions)
         q1_alone = critic.q1(batch, actions)
     assert q1.shape == q2.shape == (16,) and q1.dtype == torch.float32
-    torch.testing.assert_close(q1_alone, q1, rtol=0, atol=0)
+    # Not bit-identical: one head alone runs plain GEMMs, both heads batched ones, which round differently.
+    torch.testing.assert_close(q1_alone, q1, rtol=0, atol=1e-6)
     nonempty = torch.tensor([graph.num_nodes > 0 for graph in graphs])
     assert torch.all((q1 - q2)[nonempty].abs() > 1e-4)  # independent parameters, independent estimates
     with pytest.raises(ValueError, match="actions: expected shape"):
@@ -220,8 +226,8 @@ def test_critic_is_the_mean_of_per_node_values(critic: TwinCritic, rng: np.rando
     node_input = torch.cat([batch.nodes, (actions / critic.a_scale).unsqueeze(-1)], dim=-1)
     with torch.no_grad():
         q1, q2 = critic(batch, actions)
-        for head, q in zip(critic.heads, (q1, q2)):
-            per_node = head.packed_output(batch, node_input)
+        for head, q in enumerate((q1, q2)):
+            per_node = trunk_packed(critic.head(head), batch, node_input)
             expected = [per_node[batch.graph_index == g].mean() if graph.num_nodes else torch.tensor(0.0)
                         for g, graph in enumerate(graphs)]
             torch.testing.assert_close(q, torch.stack(expected), rtol=0, atol=1e-6)
@@ -261,8 +267,35 @@ def test_gradients_reach_every_critic_parameter_and_the_actor(critic: TwinCritic
     (-critic.q1(batch, actor.forward_packed(batch)).mean()).backward()
     for name, parameter in actor.named_parameters():
         assert parameter.grad is not None and parameter.grad.abs().sum() > 0, name
-    # Only head 1 is in the actor loss.
-    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in critic.heads[1].parameters())
+    # Only head 1 (index 0 of the stacked parameters) is in the actor loss.
+    assert all(p.grad is None or p.grad[1].abs().sum() == 0 for p in critic.parameters())
+
+
+def test_stacked_critic_is_two_independent_trunks(rng: np.random.Generator) -> None:
+    """The stacked parameters are those of two GraphTrunks built in sequence from the same seed, and each head
+    of the one-pass forward equals that trunk's own packed pass (values and parameter gradients)."""
+    torch.manual_seed(4)
+    critic = TwinCritic()
+    torch.manual_seed(4)
+    trunks = [GraphTrunk(contract.NODE_FEATURES + 1, contract.HIDDEN, contract.EDGE_HIDDEN, contract.RELATIONS,
+                         decoder_gain=1.0) for _ in range(2)]
+    for name, stacked in critic.parameters_by_name().items():
+        assert stacked.shape[0] == 2
+        for h, trunk in enumerate(trunks):
+            assert torch.equal(stacked[h], trunk.get_parameter(name)), (name, h)
+    graphs = [compact_from_scene(random_scene(rng, "s", vehicles=24, edge_probability=0.4)) for _ in range(3)]
+    batch = pack([*graphs, *random_graphs(rng, 5)])
+    actions = torch.from_numpy(rng.uniform(-5.0, 5.0, batch.num_nodes).astype(np.float32))
+    q1, q2 = critic(batch, actions)
+    (q1.square().sum() + 2.0 * q2.square().sum()).backward()
+    node_input = torch.cat([batch.nodes, (actions / critic.a_scale).unsqueeze(-1)], dim=-1)
+    for h, (trunk, q, weight) in enumerate(zip(trunks, (q1, q2), (1.0, 2.0))):
+        alone = batch.graph_mean.apply(trunk.packed_output(batch, node_input).unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(q, alone, rtol=0, atol=1e-5)
+        (weight * alone.square().sum()).backward()
+        for name, stacked in critic.parameters_by_name().items():
+            torch.testing.assert_close(stacked.grad[h], trunk.get_parameter(name).grad, rtol=1e-4, atol=1e-5,
+                                       msg=f"{name}[{h}]")
 
 
 def test_critic_action_scale() -> None:
