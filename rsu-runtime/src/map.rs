@@ -21,7 +21,7 @@ pub const MAX_POLYLINE_POINTS: usize = 64;
 const NO_CONFLICT: u8 = u8::MAX;
 
 /// Version of [`MapRepr`]'s layout.
-pub const MAP_FORMAT_VERSION: u8 = 1;
+pub const MAP_FORMAT_VERSION: u8 = 2;
 
 /// Turn of a movement.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
@@ -73,6 +73,9 @@ pub struct ConflictPoint {
     pub s_b_m: f32,
     /// Crossing or merge.
     pub kind: ConflictKind,
+    /// Acute angle between the two centre-lines at a crossing, radians in (0, π/2]; 0 for a merge. The
+    /// shallower the crossing, the longer each vehicle's body overlaps the other's lane (see `shield`).
+    pub angle_rad: f32,
 }
 
 /// Serialized form of a map, as written by `sim-harness` (postcard).
@@ -99,7 +102,8 @@ pub enum MapError {
     SpeedLimit,
     /// A path's positions are not finite or not ordered `0 ≤ entry ≤ exit ≤ length`.
     PathGeometry(u8),
-    /// A conflict names a path that does not exist, a path with itself, or a position off the path.
+    /// A conflict names a path that does not exist, a path with itself, a position off the path, or an
+    /// angle outside [0, π/2].
     Conflict(u8),
     /// Two conflicts for the same pair of paths.
     DuplicateConflict(u8),
@@ -116,7 +120,9 @@ impl core::fmt::Display for MapError {
             MapError::Malformed => write!(f, "map bytes are not a postcard MapRepr"),
             MapError::SpeedLimit => write!(f, "speed limit must be finite and positive"),
             MapError::PathGeometry(p) => write!(f, "path {p}: positions must satisfy 0 <= entry <= exit <= length"),
-            MapError::Conflict(i) => write!(f, "conflict {i}: unknown path, self-conflict or position off the path"),
+            MapError::Conflict(i) => {
+                write!(f, "conflict {i}: unknown path, self-conflict, position off the path or angle outside [0, pi/2]")
+            }
             MapError::DuplicateConflict(i) => write!(f, "conflict {i}: a second conflict for the same path pair"),
             MapError::Capacity => write!(f, "map exceeds fixed capacity"),
             MapError::Polyline(p) => write!(f, "path {p}: centre-line needs two or more finite points"),
@@ -159,7 +165,8 @@ impl IntersectionMap {
         for (i, c) in repr.conflicts.iter().enumerate() {
             let (a, b) = (c.path_a as usize, c.path_b as usize);
             let on_path = |p: usize, s: f32| s.is_finite() && s >= 0.0 && s <= repr.paths[p].length_m;
-            if a >= n || b >= n || a == b || !on_path(a, c.s_a_m) || !on_path(b, c.s_b_m) {
+            let angle_ok = c.angle_rad.is_finite() && (0.0..=core::f32::consts::FRAC_PI_2 + 1e-5).contains(&c.angle_rad);
+            if a >= n || b >= n || a == b || !on_path(a, c.s_a_m) || !on_path(b, c.s_b_m) || !angle_ok {
                 return Err(MapError::Conflict(i as u8));
             }
             if pair[a][b] != NO_CONFLICT {
@@ -209,13 +216,17 @@ impl IntersectionMap {
 
     /// The conflict point of two paths as `(s on a, s on b)`, if they have one.
     pub fn conflict(&self, a: u8, b: u8) -> Option<(f32, f32)> {
+        let c = self.conflict_point(a, b)?;
+        if c.path_a == a { Some((c.s_a_m, c.s_b_m)) } else { Some((c.s_b_m, c.s_a_m)) }
+    }
+
+    /// The conflict point record of two paths (in either order), if they have one.
+    pub fn conflict_point(&self, a: u8, b: u8) -> Option<&ConflictPoint> {
         let (ai, bi) = (a as usize, b as usize);
         if ai >= MAX_PATHS || bi >= MAX_PATHS {
             return None;
         }
-        let index = self.pair[ai][bi];
-        let c = self.repr.conflicts.get(index as usize)?;
-        if c.path_a == a { Some((c.s_a_m, c.s_b_m)) } else { Some((c.s_b_m, c.s_a_m)) }
+        self.repr.conflicts.get(self.pair[ai][bi] as usize)
     }
 
     /// The map of the paper's scenario as `sim-harness` builds it in SUMO: a 4-way one-lane junction,
@@ -342,12 +353,12 @@ impl MapBuilder {
                     continue; // diverging movements share a lane, they do not conflict
                 }
                 let point = if ga.exit == gb.exit {
-                    Some((paths[a].exit_m, paths[b].exit_m, ConflictKind::Merge))
+                    Some((paths[a].exit_m, paths[b].exit_m, ConflictKind::Merge, 0.0))
                 } else {
-                    first_crossing(ga, gb).map(|(sa, sb)| (sa, sb, ConflictKind::Crossing))
+                    first_crossing(ga, gb).map(|(sa, sb, angle)| (sa, sb, ConflictKind::Crossing, angle))
                 };
-                if let Some((s_a_m, s_b_m, kind)) = point {
-                    let c = ConflictPoint { path_a: a as u8, path_b: b as u8, s_a_m, s_b_m, kind };
+                if let Some((s_a_m, s_b_m, kind, angle_rad)) = point {
+                    let c = ConflictPoint { path_a: a as u8, path_b: b as u8, s_a_m, s_b_m, kind, angle_rad };
                     conflicts.push(c).map_err(|_| MapError::Capacity)?;
                 }
             }
@@ -360,8 +371,9 @@ fn polyline_length(points: &[[f32; 2]]) -> f32 {
     points.windows(2).map(|w| libm::hypotf(w[1][0] - w[0][0], w[1][1] - w[0][1])).sum()
 }
 
-/// First intersection of the junction parts of two centre-lines, as positions along each.
-fn first_crossing(a: &PathGeometry, b: &PathGeometry) -> Option<(f32, f32)> {
+/// First intersection of the junction parts of two centre-lines, as positions along each and the acute angle
+/// between the two segments there.
+fn first_crossing(a: &PathGeometry, b: &PathGeometry) -> Option<(f32, f32, f32)> {
     let mut s_a = polyline_length(&a.points[..=a.entry_point]);
     for i in a.entry_point..a.exit_point {
         let (p0, p1) = (a.points[i], a.points[i + 1]);
@@ -371,7 +383,9 @@ fn first_crossing(a: &PathGeometry, b: &PathGeometry) -> Option<(f32, f32)> {
             let (q0, q1) = (b.points[j], b.points[j + 1]);
             let seg_b = libm::hypotf(q1[0] - q0[0], q1[1] - q0[1]);
             if let Some((t, u)) = segment_intersection(p0, p1, q0, q1) {
-                return Some((s_a + t * seg_a, s_b + u * seg_b));
+                let dot = (p1[0] - p0[0]) * (q1[0] - q0[0]) + (p1[1] - p0[1]) * (q1[1] - q0[1]);
+                let cos = (dot / (seg_a * seg_b)).abs().min(1.0);
+                return Some((s_a + t * seg_a, s_b + u * seg_b, libm::acosf(cos)));
             }
             s_b += seg_b;
         }
@@ -470,6 +484,31 @@ impl SquareJunction {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn crossing_angles_follow_the_geometry() {
+        let map = IntersectionMap::paper();
+        for c in map.conflicts() {
+            match c.kind {
+                ConflictKind::Merge => assert_eq!(c.angle_rad, 0.0),
+                ConflictKind::Crossing => assert!(c.angle_rad > 0.0 && c.angle_rad <= core::f32::consts::FRAC_PI_2 + 1e-5),
+            }
+        }
+        // Two straight movements from adjacent arms cross at a right angle; straight × left is shallower.
+        let degrees = |a: u8, b: u8| map.conflict_point(a, b).unwrap().angle_rad.to_degrees();
+        assert!((degrees(1, 4) - 90.0).abs() < 0.01);
+        assert!(degrees(1, 5) < 60.0);
+        assert_eq!(map.conflict_point(4, 1), map.conflict_point(1, 4));
+    }
+
+    #[test]
+    fn a_conflict_angle_out_of_range_is_refused() {
+        let mut repr = IntersectionMap::paper().repr().clone();
+        repr.conflicts[0].angle_rad = 2.0;
+        assert_eq!(IntersectionMap::new(repr.clone()).unwrap_err(), MapError::Conflict(0));
+        repr.conflicts[0].angle_rad = f32::NAN;
+        assert_eq!(IntersectionMap::new(repr).unwrap_err(), MapError::Conflict(0));
+    }
 
     #[test]
     fn paper_map_has_twelve_paths_and_the_known_conflicts() {

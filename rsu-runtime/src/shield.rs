@@ -4,7 +4,9 @@
 //! acceleration. A pair fails when
 //! - **conflict zone:** two vehicles with a shared conflict point ahead would occupy it at overlapping times
 //!   (a vehicle occupies a point from `radius` before its front reaches it until its rear is `radius`
-//!   past it; the intervals must stay `time_margin` apart), or
+//!   past it; the intervals must stay `time_margin` apart). At a crossing of angle θ, a body of width `W`
+//!   overlaps the other lane for `W/2·(1/sin θ + 1/tan θ)` either side of the point along its path, which is
+//!   `W/2` at a right angle and grows fast for shallow crossings, so the radius grows by the difference; or
 //! - **headway:** a follower would come closer than `min_gap` to its leader's rear on a shared lane.
 //!
 //! Both vehicles of a failing pair are told to plan locally. Their future motion is then unknown, so the
@@ -13,19 +15,24 @@
 //! never pass. Nothing allocates; the trajectories live in the shield (`N × (steps + 1)` floats).
 
 use crate::graph::{DIVERGE_M, Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
-use crate::map::IntersectionMap;
+use crate::map::{ConflictKind, IntersectionMap};
 use crate::message::LocalPlanningReason;
 
 /// Prediction steps of the horizon (3 s at 0.1 s).
 pub const HORIZON_STEPS: usize = 30;
+/// Crossing angles below this are treated as this, radians (15°).
+pub const MIN_CROSSING_ANGLE_RAD: f32 = 0.2618;
 
 /// Shield parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ShieldConfig {
     /// Prediction step, s.
     pub dt_s: f32,
-    /// Half-extent of a conflict zone along each path, m (lane width and then some).
+    /// Half-extent of a conflict zone along each path at a right-angle crossing and at merges, m (lane width
+    /// and then some); shallower crossings get more (see the module docs).
     pub conflict_radius_m: f32,
+    /// Width of a vehicle's footprint, m, for the extent of shallow crossings.
+    pub vehicle_width_m: f32,
     /// Minimum time between two vehicles' occupancy of one conflict zone, s.
     pub time_margin_s: f32,
     /// Minimum bumper-to-bumper gap on a shared lane, m.
@@ -48,6 +55,7 @@ impl ShieldConfig {
         Self {
             dt_s: 0.1,
             conflict_radius_m: 2.5,
+            vehicle_width_m: 2.0,
             time_margin_s: 0.5,
             min_gap_m: 2.0,
             fallback_decel_mps2: 4.5,
@@ -179,10 +187,21 @@ impl<const N: usize> Shield<N> {
         }
     }
 
+    /// Half-extent of the zone around a conflict point along either path, m.
+    pub fn zone_radius_m(&self, kind: ConflictKind, angle_rad: f32) -> f32 {
+        let base = self.config.conflict_radius_m;
+        if kind == ConflictKind::Merge {
+            return base; // the same-lane headway check takes over once the two share the exit lane
+        }
+        // Below 15° the formula runs away; such a "crossing" is a merge in all but name.
+        let theta = angle_rad.clamp(MIN_CROSSING_ANGLE_RAD, core::f32::consts::FRAC_PI_2);
+        let overlap = 0.5 * self.config.vehicle_width_m * (1.0 / libm::sinf(theta) + 1.0 / libm::tanf(theta));
+        base + (overlap - 0.5 * self.config.vehicle_width_m).max(0.0)
+    }
+
     /// Occupancy of a conflict point at `point_m` by one trajectory: `(first, last)` step, if any.
-    fn occupancy(&self, t: &Trajectory, point_m: f32) -> Option<(usize, usize)> {
-        let (from, to) =
-            (point_m - self.config.conflict_radius_m, point_m + VEHICLE_LENGTH_M + self.config.conflict_radius_m);
+    fn occupancy(&self, t: &Trajectory, point_m: f32, radius_m: f32) -> Option<(usize, usize)> {
+        let (from, to) = (point_m - radius_m, point_m + VEHICLE_LENGTH_M + radius_m);
         let inside = |s: f32| s >= from && s <= to;
         let first = t.iter().position(|&s| inside(s))?;
         let last = t.iter().rposition(|&s| inside(s)).unwrap_or(first);
@@ -190,11 +209,14 @@ impl<const N: usize> Shield<N> {
     }
 
     /// Occupancy interval of a slot: its proposed trajectory if advised, else the hull of cruising and braking.
-    fn interval(&self, slot: usize, point_m: f32, advised: bool) -> Option<(usize, usize)> {
+    fn interval(&self, slot: usize, point_m: f32, radius_m: f32, advised: bool) -> Option<(usize, usize)> {
         if advised {
-            return self.occupancy(&self.proposed[slot], point_m);
+            return self.occupancy(&self.proposed[slot], point_m, radius_m);
         }
-        match (self.occupancy(&self.cruise[slot], point_m), self.occupancy(&self.brake[slot], point_m)) {
+        match (
+            self.occupancy(&self.cruise[slot], point_m, radius_m),
+            self.occupancy(&self.brake[slot], point_m, radius_m),
+        ) {
             (Some(a), Some(b)) => Some((a.0.min(b.0), a.1.max(b.1))),
             (Some(a), None) | (None, Some(a)) => Some(a),
             (None, None) => None,
@@ -210,9 +232,13 @@ impl<const N: usize> Shield<N> {
         verdicts: &[Verdict; N],
     ) -> bool {
         let (va, vb) = (&graph.nodes()[a].vehicle, &graph.nodes()[b].vehicle);
-        let Some((sa, sb)) = map.conflict(va.path, vb.path) else { return true };
+        let Some(point) = map.conflict_point(va.path, vb.path) else { return true };
+        let (sa, sb) = if point.path_a == va.path { (point.s_a_m, point.s_b_m) } else { (point.s_b_m, point.s_a_m) };
+        let radius = self.zone_radius_m(point.kind, point.angle_rad);
         let advised = |s: usize| matches!(verdicts[s], Verdict::Advise(_));
-        let (Some(ia), Some(ib)) = (self.interval(a, sa, advised(a)), self.interval(b, sb, advised(b))) else {
+        let (Some(ia), Some(ib)) =
+            (self.interval(a, sa, radius, advised(a)), self.interval(b, sb, radius, advised(b)))
+        else {
             return true;
         };
         let margin = libm::ceilf(self.config.time_margin_s / self.config.dt_s) as usize;
@@ -286,6 +312,45 @@ mod tests {
 
     fn shield() -> Shield<8> {
         Shield::new(ShieldConfig::new(13.89, -5.0, 5.0))
+    }
+
+    #[test]
+    fn zone_radius_grows_as_the_crossing_gets_shallower() {
+        let sh = shield();
+        let base = sh.config().conflict_radius_m;
+        assert!((sh.zone_radius_m(ConflictKind::Crossing, FRAC_PI_2) - base).abs() < 1e-5);
+        assert_eq!(sh.zone_radius_m(ConflictKind::Merge, 0.0), base);
+        let at = |deg: f32| sh.zone_radius_m(ConflictKind::Crossing, deg.to_radians());
+        // W = 2 m: 1/sin 47.8° + 1/tan 47.8° − 1 = 1.258 m more than at a right angle.
+        assert!((at(47.8) - (base + 1.258)).abs() < 0.01, "{}", at(47.8));
+        assert!(at(30.0) > at(47.8) && at(47.8) > at(73.1) && at(73.1) > base);
+        // Below 15° the extent stops growing instead of diverging.
+        assert_eq!(at(5.0), at(15.0));
+        assert!(at(0.0).is_finite());
+    }
+
+    /// A vehicle standing 3.2 m before a crossing point blocks the point at a shallow crossing (47.8°, the
+    /// paper map's straight × left), where its body already overlaps the other lane, but not at a right angle.
+    #[test]
+    fn a_standing_vehicle_near_a_shallow_crossing_blocks_it() {
+        let map = IntersectionMap::paper();
+        let point = map.conflict_point(1, 5).unwrap();
+        assert_eq!(point.kind, ConflictKind::Crossing);
+        assert!((point.angle_rad.to_degrees() - 47.8).abs() < 0.5);
+        let check = |waiting_path: u8, moving_path: u8| {
+            let (s_wait, s_move) = map.conflict(waiting_path, moving_path).unwrap();
+            let vs = [vehicle(1, waiting_path, s_wait - 3.2, 0.0), vehicle(2, moving_path, s_move - 12.0, 8.0)];
+            let mut g = G::new();
+            g.build(&map, &vs, 0.5).unwrap();
+            let mut verdicts = [Verdict::Advise(0.0); 8];
+            shield().check(&map, &g, &[0.0; 8], &mut verdicts);
+            verdicts
+        };
+        let shallow = check(5, 1);
+        assert_eq!(shallow[1], Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected));
+        let right_angle = check(4, 1);
+        assert_eq!(right_angle[0], Verdict::Advise(0.0));
+        assert_eq!(right_angle[1], Verdict::Advise(0.0));
     }
 
     #[test]

@@ -99,6 +99,12 @@ fn sumo_maps_have_the_built_in_paths_and_conflict_pairs() {
         assert_eq!(sumo.conflicts().len(), 28, "{scenario:?}");
         // Opposite left turns pass each other in SUMO's geometry too.
         assert!(sumo.conflict(2, 8).is_none() && sumo.conflict(5, 11).is_none(), "{scenario:?}");
+        // The crossing angles, which size the shield's conflict zones, agree within 20°
+        // (SUMO's left-turn curves are flatter polylines than our arcs: up to 17° apart on the reference map).
+        for (c, d) in sumo.conflicts().iter().zip(ours.conflicts()) {
+            let (s, b) = (c.angle_rad.to_degrees(), d.angle_rad.to_degrees());
+            assert!((s - b).abs() < 20.0, "{scenario:?} {} x {}: SUMO {s:.1}°, built-in {b:.1}°", c.path_a, c.path_b);
+        }
     }
 }
 
