@@ -165,7 +165,8 @@ impl IntersectionMap {
         for (i, c) in repr.conflicts.iter().enumerate() {
             let (a, b) = (c.path_a as usize, c.path_b as usize);
             let on_path = |p: usize, s: f32| s.is_finite() && s >= 0.0 && s <= repr.paths[p].length_m;
-            let angle_ok = c.angle_rad.is_finite() && (0.0..=core::f32::consts::FRAC_PI_2 + 1e-5).contains(&c.angle_rad);
+            let angle_ok =
+                c.angle_rad.is_finite() && (0.0..=core::f32::consts::FRAC_PI_2 + 1e-5).contains(&c.angle_rad);
             if a >= n || b >= n || a == b || !on_path(a, c.s_a_m) || !on_path(b, c.s_b_m) || !angle_ok {
                 return Err(MapError::Conflict(i as u8));
             }
@@ -491,7 +492,9 @@ mod tests {
         for c in map.conflicts() {
             match c.kind {
                 ConflictKind::Merge => assert_eq!(c.angle_rad, 0.0),
-                ConflictKind::Crossing => assert!(c.angle_rad > 0.0 && c.angle_rad <= core::f32::consts::FRAC_PI_2 + 1e-5),
+                ConflictKind::Crossing => {
+                    assert!(c.angle_rad > 0.0 && c.angle_rad <= core::f32::consts::FRAC_PI_2 + 1e-5)
+                }
             }
         }
         // Two straight movements from adjacent arms cross at a right angle; straight × left is shallower.

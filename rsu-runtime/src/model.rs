@@ -95,19 +95,75 @@ impl<const N: usize, const E: usize> Policy<N, E> for NativeActor<'_, N> {
     }
 
     fn infer(&mut self, graph: &Graph<N, E>, out: &mut [f32; N]) -> Result<(), Self::Error> {
-        *out = [0.0; N];
         let nodes = graph.nodes();
-        let edges = graph.edges();
+        self.run(nodes.len(), |slot| nodes[slot].features, graph.edges(), graph.omega(), out);
+        Ok(())
+    }
+}
+
+/// Why [`NativeActor::infer_parts`] refused its inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PartsError {
+    /// More feature rows than slots.
+    TooManyNodes,
+    /// An edge whose endpoint is not a node, a self-loop, or a relation out of range.
+    BadEdge,
+    /// Edges not sorted by (target, relation, source), or one ordered pair twice.
+    Unsorted,
+}
+
+impl<const N: usize> NativeActor<'_, N> {
+    /// The same inference on a graph given as parts (the compact graph of `sim-harness/PROTOCOL.md`): node
+    /// features per slot, edges sorted by (target, relation, source), ω. Checks the parts first (O(edges)), so
+    /// recorded graphs can be replayed without the graph builder.
+    pub fn infer_parts(
+        &mut self,
+        features: &[[f32; NODE_IN]],
+        edges: &[Edge],
+        omega: f32,
+        out: &mut [f32; N],
+    ) -> Result<(), PartsError> {
+        let n = features.len();
+        if n > N {
+            return Err(PartsError::TooManyNodes);
+        }
+        let key = |e: &Edge| (e.target, e.relation.0, e.source);
+        for e in edges {
+            if e.source as usize >= n
+                || e.target as usize >= n
+                || e.source == e.target
+                || e.relation.0 as usize >= RELATIONS
+            {
+                return Err(PartsError::BadEdge);
+            }
+        }
+        if edges.windows(2).any(|w| key(&w[0]) >= key(&w[1])) {
+            return Err(PartsError::Unsorted);
+        }
+        self.run(n, |slot| features[slot], edges, omega, out);
+        Ok(())
+    }
+
+    /// The network on `n` nodes whose features `feature(slot)` gives, over `edges` (sorted, endpoints below `n`).
+    fn run(
+        &mut self,
+        n: usize,
+        feature: impl Fn(usize) -> [f32; NODE_IN],
+        edges: &[Edge],
+        omega: f32,
+        out: &mut [f32; N],
+    ) {
+        *out = [0.0; N];
+        let n = n.min(N);
 
         // Encoders.
         let node_w = self.matrix::<HIDDEN, NODE_IN>(offset::NODE_W);
-        for (slot, node) in nodes.iter().enumerate() {
-            let mut n = self.vector::<HIDDEN>(offset::NODE_B);
-            n.gemv(1.0, &node_w, &Vector::<NODE_IN>::from(node.features), 1.0);
-            relu(&mut n);
-            self.encoded[slot].copy_from_slice(n.as_slice());
+        for slot in 0..n {
+            let mut h = self.vector::<HIDDEN>(offset::NODE_B);
+            h.gemv(1.0, &node_w, &Vector::<NODE_IN>::from(feature(slot)), 1.0);
+            relu(&mut h);
+            self.encoded[slot].copy_from_slice(h.as_slice());
         }
-        let omega = graph.omega();
         let mut o = self.vector::<HIDDEN>(offset::OMEGA_B);
         o.gemv(1.0, &self.matrix::<HIDDEN, 2>(offset::OMEGA_W), &Vector::<2>::new(omega, 1.0 - omega), 1.0);
         relu(&mut o);
@@ -122,7 +178,7 @@ impl<const N: usize, const E: usize> Policy<N, E> for NativeActor<'_, N> {
 
         // RGCN⁺: h1_i = ReLU(W_0 n_i + Σ_r W1_r [mean_r n_j ‖ mean_r ẽ_ji] + b_1).
         let self_w = self.matrix::<HIDDEN, HIDDEN>(offset::CONV1_SELF);
-        for target in 0..nodes.len() {
+        for target in 0..n {
             let mut acc = self.vector::<HIDDEN>(offset::CONV1_B);
             acc.gemv(1.0, &self_w, &Vector::<HIDDEN>::from_column_slice(&self.encoded[target]), 1.0);
             for_each_relation(incoming(edges, target), |r, run| {
@@ -150,7 +206,7 @@ impl<const N: usize, const E: usize> Policy<N, E> for NativeActor<'_, N> {
         let decoder_bias = self.params()[offset::DEC_B];
         let (a_min, a_max) = (self.weights.a_min, self.weights.a_max);
         let (mid, half) = ((a_max + a_min) * 0.5, (a_max - a_min) * 0.5);
-        for (target, slot_out) in out.iter_mut().enumerate().take(nodes.len()) {
+        for (target, slot_out) in out.iter_mut().enumerate().take(n) {
             let mut acc = self.vector::<HIDDEN>(offset::CONV2_B);
             acc.gemv(1.0, &root_w, &Vector::<HIDDEN>::from_column_slice(&self.hidden[target]), 1.0);
             for_each_relation(incoming(edges, target), |r, run| {
@@ -170,7 +226,6 @@ impl<const N: usize, const E: usize> Policy<N, E> for NativeActor<'_, N> {
             let y = decoder.dot(&z) + decoder_bias;
             *slot_out = mid + half * libm::tanhf(y);
         }
-        Ok(())
     }
 }
 

@@ -236,8 +236,7 @@ impl<const N: usize> Shield<N> {
         let (sa, sb) = if point.path_a == va.path { (point.s_a_m, point.s_b_m) } else { (point.s_b_m, point.s_a_m) };
         let radius = self.zone_radius_m(point.kind, point.angle_rad);
         let advised = |s: usize| matches!(verdicts[s], Verdict::Advise(_));
-        let (Some(ia), Some(ib)) =
-            (self.interval(a, sa, radius, advised(a)), self.interval(b, sb, radius, advised(b)))
+        let (Some(ia), Some(ib)) = (self.interval(a, sa, radius, advised(a)), self.interval(b, sb, radius, advised(b)))
         else {
             return true;
         };
