@@ -92,6 +92,8 @@ pub struct RunResult {
     pub steps: usize,
     /// Collision events.
     pub collisions: usize,
+    /// Planned vehicles that entered the network.
+    pub departed: usize,
     /// Completed trips (collided vehicles excluded).
     pub trips: Vec<Trip>,
     /// Per-step records.
@@ -303,6 +305,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 shield: config.shield,
                 steps: 0,
                 collisions: 0,
+                departed: 0,
                 trips: Vec::new(),
                 step_records: Vec::new(),
                 tripinfo: prepared.files.tripinfo.clone(),
@@ -319,7 +322,16 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     /// wire format and its own decoder, and the step's reward is computed.
     fn advance(&mut self) -> Result<Advanced, String> {
         let sumo = self.sumo.as_mut().ok_or("the episode is over")?;
-        let step = sumo.step(&mut self.batch).map_err(|e| format!("SUMO step failed: {e}"))?;
+        let step = match sumo.step(&mut self.batch) {
+            Ok(step) => step,
+            Err(e) => {
+                let at = format!("t = {:.1} s (step {})", self.time_s, self.result.steps + 1);
+                return Err(match sumo.exit_status() {
+                    Some(status) => format!("SUMO died during the step after {at} ({status}): {e}"),
+                    None => format!("SUMO step after {at} failed: {e}"),
+                });
+            }
+        };
         self.batch.clear();
         self.result.steps += 1;
         let now_ms = (step.time * 1000.0).round() as u64;
@@ -477,6 +489,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     /// Closes SUMO (if still running) and hands back what the run measured.
     fn finish(mut self) -> Result<RunResult, String> {
         self.result.wall_s = self.started.elapsed().as_secs_f64();
+        self.result.departed = self.departed;
         let stats = self.rsu.stats();
         self.result.reports_accepted = stats.reports;
         self.result.reports_implausible = stats.rejected_not_fresh

@@ -68,6 +68,9 @@ pub struct EvalConfig {
     pub episodes: usize,
     /// Simulated seconds per run (paper scenario).
     pub duration_s: f64,
+    /// Total Poisson demand of the paper scenario, veh/h (absent from older reports: the paper's 1200).
+    #[serde(default = "paper_demand")]
+    pub demand_veh_h: f64,
     /// Experiment seed (the same demand for every ω).
     pub seed: u64,
     /// Label of the inference backend (recorded, and part of a job's identity).
@@ -86,6 +89,11 @@ pub struct EvalConfig {
     /// rerun rather than reused, since there would be nothing to watch. Absent from older reports.
     #[serde(default)]
     pub gui: bool,
+}
+
+/// The paper's demand, veh/h: what files written before `demand_veh_h` existed ran.
+fn paper_demand() -> f64 {
+    scenario::PAPER_VEHICLES_PER_HOUR
 }
 
 impl EvalConfig {
@@ -114,7 +122,9 @@ impl EvalConfig {
     /// The scenario spec.
     pub fn spec(&self) -> ScenarioSpec {
         match self.scenario {
-            EvalScenario::Paper => ScenarioSpec::paper().with_duration_s(self.duration_s),
+            EvalScenario::Paper => ScenarioSpec::paper()
+                .with_duration_s(self.duration_s)
+                .with_poisson(|p| p.vehicles_per_hour = self.demand_veh_h),
             EvalScenario::Reference => ScenarioSpec::reference(),
         }
     }
@@ -136,6 +146,9 @@ impl EvalConfig {
         }
         if self.scenario == EvalScenario::Paper && !(self.duration_s.is_finite() && self.duration_s > 0.0) {
             return Err(format!("duration must be a positive number of seconds, got {}", self.duration_s));
+        }
+        if !(self.demand_veh_h.is_finite() && self.demand_veh_h > 0.0) {
+            return Err(format!("demand must be a positive number of vehicles per hour, got {}", self.demand_veh_h));
         }
         if self.jobs == 0 {
             return Err("at least one worker is needed".into());
@@ -159,6 +172,9 @@ pub struct JobKey {
     pub seed: u64,
     /// Simulated steps.
     pub horizon_steps: u32,
+    /// Total demand, veh/h (absent from older job files: the paper's 1200).
+    #[serde(default = "paper_demand")]
+    pub demand_veh_h: f64,
     /// Shield.
     pub shield: bool,
     /// Backend label.
@@ -560,6 +576,7 @@ where
                 episode: e,
                 seed: config.episode_seed(e),
                 horizon_steps: spec.horizon_steps,
+                demand_veh_h: config.demand_veh_h,
                 shield: config.shield,
                 backend: config.backend.clone(),
                 model: config.model.clone(),
@@ -637,8 +654,9 @@ where
                             finished.lock().unwrap_or_else(|e| e.into_inner()).push((index, summary));
                         }
                         Err(e) => {
-                            eprintln!("[eval] job {name} failed: {e}");
-                            errors.lock().unwrap_or_else(|e| e.into_inner()).push(format!("{name}: {e}"));
+                            let label = format!("job {name} (ω {:.3}, episode {})", job.key.omega, job.episode);
+                            eprintln!("[eval] {label} failed: {e}");
+                            errors.lock().unwrap_or_else(|e| e.into_inner()).push(format!("{label}: {e}"));
                         }
                     }
                 }

@@ -6,6 +6,7 @@ pub mod check;
 pub mod closed_loop;
 pub mod eval;
 pub mod metrics;
+pub mod model_file;
 pub mod pareto;
 pub mod plots;
 pub mod scenario;

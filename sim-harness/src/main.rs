@@ -88,6 +88,9 @@ struct SimArgs {
     /// Simulated seconds per run (paper scenario).
     #[arg(long, default_value_t = 300.0)]
     duration: f64,
+    /// Total demand of the paper scenario, veh/h (Poisson, split equally over the 12 movements).
+    #[arg(long, value_name = "VEH_PER_H", default_value_t = sim_harness::scenario::PAPER_VEHICLES_PER_HOUR)]
+    demand: f64,
     /// Experiment seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -100,6 +103,22 @@ struct SimArgs {
     /// Watch it in sumo-gui (`eval` then runs its jobs one at a time and reruns finished ones).
     #[arg(long)]
     gui: bool,
+}
+
+impl SimArgs {
+    /// Checks `--duration` and `--demand` (each must be a positive number).
+    fn validate(&self) -> Result<(), String> {
+        if !(self.duration.is_finite() && self.duration > 0.0) {
+            return Err(format!("--duration must be a positive number of seconds, got {}", self.duration));
+        }
+        if !(self.demand.is_finite() && self.demand > 0.0) {
+            return Err(format!("--demand must be a positive number of vehicles per hour, got {}", self.demand));
+        }
+        if self.scenario == ScenarioName::Reference && self.demand != sim_harness::scenario::PAPER_VEHICLES_PER_HOUR {
+            return Err("--demand applies to the paper scenario (the reference runs 4-vehicle episodes)".into());
+        }
+        Ok(())
+    }
 }
 
 impl Backend {
@@ -126,8 +145,10 @@ enum LoadedPolicy {
 /// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name.
 fn load_policy(model: &Path, backend: Backend) -> Result<LoadedPolicy, String> {
     let named = |e: OnnxError| format!("{}: {e}", model.display());
+    // The contract (parameter and declared input shapes) is checked alike for both backends.
+    let file = sim_harness::model_file::check_contract(model)?;
     Ok(match backend {
-        Backend::Native => LoadedPolicy::Native(OnnxFile::read(model).and_then(|f| f.weights()).map_err(named)?),
+        Backend::Native => LoadedPolicy::Native(file.weights().map_err(named)?),
         Backend::Tract => LoadedPolicy::Tract {
             path: model.to_path_buf(),
             first: Mutex::new(Some(Box::new(TractPolicy::from_path(model).map_err(named)?))),
@@ -378,11 +399,11 @@ fn run(cli: Cli) -> Result<(), String> {
             if !(0.0..=1.0).contains(&omega) {
                 return Err(format!("--omega must lie in [0, 1], got {omega}"));
             }
-            if !(sim.duration.is_finite() && sim.duration > 0.0) {
-                return Err(format!("--duration must be a positive number of seconds, got {}", sim.duration));
-            }
+            sim.validate()?;
             let spec = match sim.scenario {
-                ScenarioName::Paper => ScenarioSpec::paper().with_duration_s(sim.duration),
+                ScenarioName::Paper => ScenarioSpec::paper()
+                    .with_duration_s(sim.duration)
+                    .with_poisson(|p| p.vehicles_per_hour = sim.demand),
                 ScenarioName::Reference => ScenarioSpec::reference(),
             };
             let config = LoopConfig {
@@ -394,8 +415,10 @@ fn run(cli: Cli) -> Result<(), String> {
                 gui: sim.gui,
             };
             let policy = load_policy(&sim.model, sim.backend)?;
-            let result = closed_loop::run(&config, policy.instance()?)?;
-            write_run(&out, &result)?;
+            let result = closed_loop::run(&config, policy.instance()?)
+                .map_err(|e| format!("run at ω {omega} (seed {}, {} veh/h): {e}", sim.seed, sim.demand))?;
+            let demand = (sim.scenario == ScenarioName::Paper).then_some(sim.demand);
+            write_run(&out, &result, demand)?;
             println!(
                 "{} steps in {:.1} s ({:.0} steps/s); {} trips, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions; wrote {}",
                 result.steps,
@@ -453,6 +476,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 let ignored = jobs.filter(|&j| j > 1).map(|j| format!(" (--jobs {j} ignored)")).unwrap_or_default();
                 eprintln!("[eval] --gui: the jobs run one at a time in sumo-gui, finished ones are rerun{ignored}");
             }
+            sim.validate()?;
             let jobs = if sim.gui { 1 } else { jobs.unwrap_or(2) };
             let baselines = read_baselines(baselines.as_deref())?;
             let config = EvalConfig {
@@ -463,6 +487,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 omegas,
                 episodes,
                 duration_s: sim.duration,
+                demand_veh_h: sim.demand,
                 seed: sim.seed,
                 backend: sim.backend.label().to_string(),
                 model: sim.model.display().to_string(),
@@ -731,14 +756,16 @@ fn fmt_opt(value: Option<f64>, unit: &str) -> String {
 }
 
 /// Writes run.json (summary and trips), trips.csv and steps.csv, each atomically.
-fn write_run(out: &std::path::Path, r: &closed_loop::RunResult) -> Result<(), String> {
+fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Option<f64>) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let summary = serde_json::json!({
         "omega": r.omega,
+        "demand_veh_h": demand_veh_h,
         "shield": r.shield,
         "steps": r.steps,
         "wall_s": r.wall_s,
         "collisions": r.collisions,
+        "departed": r.departed,
         "trips": r.trips.len(),
         "mean_travel_time_s": r.mean_travel_time_s(),
         "co2_per_petrol_trip_g": r.co2_per_petrol_trip_g(),

@@ -40,6 +40,10 @@ fn out_of_range_arguments_are_refused() {
         (vec!["run", "--duration=-3"], "--duration must be"),
         (vec!["run", "--backend", "gpu"], "gpu"),
         (vec!["eval", "--omegas", "0"], "at least one ω"),
+        (vec!["run", "--demand", "0"], "--demand must be a positive number"),
+        (vec!["run", "--demand", "NaN"], "--demand must be a positive number"),
+        (vec!["eval", "--demand=-600"], "--demand must be a positive number"),
+        (vec!["eval", "--scenario", "reference", "--demand", "2400"], "--demand applies to the paper scenario"),
         (vec!["nonsense"], "nonsense"),
     ] {
         let (code, text) = harness(&args);
@@ -74,5 +78,65 @@ fn eval_gui_runs_sequentially_and_validates_first() {
     assert_eq!(code, 0, "{text}");
     for flag in ["--gui", "--seed", "--backend", "--shield", "--model", "--scenario", "--duration", "--jobs"] {
         assert!(text.contains(flag), "eval --help lacks {flag}: {text}");
+    }
+}
+
+/// Writes a copy of `onnx/pareto.onnx` edited with the `onnx` package of the project's `.venv` (setup.sh
+/// installs it): a valid ONNX model that breaks the tensor contract in one place.
+fn wrong_shaped(name: &str, edit: &str) -> std::path::PathBuf {
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+    let python = std::path::Path::new(root).join(".venv/bin/python");
+    assert!(python.is_file(), "{} is missing: run scripts/setup.sh", python.display());
+    let out = temp(name, b"");
+    let script = format!(
+        "import onnx, numpy as np\nfrom onnx import numpy_helper\nm = onnx.load('onnx/pareto.onnx')\ng = m.graph\n\
+         {edit}\nonnx.checker.check_model(m)\nonnx.save(m, {:?})\n",
+        out.to_str().unwrap()
+    );
+    let status = std::process::Command::new(&python).args(["-c", &script]).current_dir(root).status().unwrap();
+    assert!(status.success(), "writing {name} with {}", python.display());
+    out
+}
+
+#[test]
+fn wrong_shaped_models_are_refused_before_sumo_starts() {
+    let replace = |tensor: &str, shape: &str| {
+        format!(
+            "i = [t.name for t in g.initializer].index('{tensor}')\n\
+             g.initializer[i].CopyFrom(numpy_helper.from_array(np.zeros({shape}, np.float32), '{tensor}'))"
+        )
+    };
+    let cases = [
+        // Broadcastable: tract alone would run it, silently wrong.
+        ("bias.onnx", replace("head.bias", "[1]"), "parameter head.bias has shape [1], the contract says [64]"),
+        (
+            "weight.onnx",
+            replace("node_encoder.weight", "[64, 5]"),
+            "parameter node_encoder.weight has shape [64, 5], the contract says [64, 4]",
+        ),
+        (
+            "input.onnx",
+            "[i for i in g.input if i.name == 'node_features'][0].type.tensor_type.shape.dim[2].dim_value = 5".into(),
+            "input node_features has shape [1, 32, 5], the contract says [1, 32, 4]",
+        ),
+        (
+            "output.onnx",
+            "g.output[0].type.tensor_type.shape.dim[1].dim_value = 16".into(),
+            "output acceleration has shape [1, 16], the contract says [1, 32]",
+        ),
+    ];
+    for (name, edit, needle) in cases {
+        let model = wrong_shaped(name, &edit);
+        let out = model.with_extension("out");
+        for backend in ["native", "tract"] {
+            for command in ["run", "eval"] {
+                let args =
+                    [command, "--model", model.to_str().unwrap(), "--backend", backend, "--out", out.to_str().unwrap()];
+                let (code, text) = harness(&args);
+                assert_eq!(code, 1, "{args:?}: {text}");
+                assert!(text.contains(name) && text.contains(needle) && !text.contains("panicked"), "{args:?}: {text}");
+                assert!(!out.exists(), "{args:?}: output (and SUMO's folder) created before the model was checked");
+            }
+        }
     }
 }

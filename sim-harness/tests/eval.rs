@@ -20,6 +20,7 @@ fn tiny_config(out_dir: &Path) -> EvalConfig {
         omegas: 3,
         episodes: 1,
         duration_s: 30.0,
+        demand_veh_h: 1200.0,
         seed: 3,
         backend: "native".into(),
         model: "embedded".into(),

@@ -467,3 +467,32 @@ fn log_file_and_output_tail() {
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(text.contains("Answered with error to command 0xc4"), "{text}");
 }
+
+/// A TraCI port someone else listens on: SUMO cannot bind it and quits, while the client's connection reaches
+/// the other program, which never answers. The handshake watches the child, so the error comes at once (not
+/// after the I/O timeout) and names the port; an unset port is picked free and works meanwhile.
+#[test]
+fn a_taken_port_is_named_not_waited_on() {
+    let dir = Scratch::new("port");
+    let taken = std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let vehicles = r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#;
+    let started = Instant::now();
+    let err = Sumo::launch(&paper(&dir, vehicles).port(port).io_timeout(Duration::from_secs(30))).unwrap_err();
+    let took = started.elapsed();
+    let text = err.to_string();
+    assert!(matches!(err, TraciError::Launch(_)), "{text}");
+    assert!(took < Duration::from_secs(5), "took {took:?}: {text}");
+    assert!(text.contains(&format!("TraCI port {port} is already in use")), "{text}");
+    assert!(text.contains("Address already in use"), "{text}");
+
+    let mut sumo = launch(&paper(&dir, vehicles));
+    assert_ne!(sumo.port(), port);
+    sumo.simulation_step().unwrap();
+    drop(taken);
+    // A free port given explicitly is used.
+    let free = sim_harness::traci::free_port().unwrap();
+    let mut fixed = launch(&paper(&dir, vehicles).port(free));
+    assert_eq!(fixed.port(), free);
+    fixed.simulation_step().unwrap();
+}

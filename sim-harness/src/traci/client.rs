@@ -151,6 +151,8 @@ pub struct Sumo {
     api_version: i32,
     software: String,
     empty_batch: StepBatch,
+    /// While set (the handshake of a launched child), waiting for an answer also watches the child process.
+    watch_child: bool,
 }
 
 /// Asks the OS for a free TCP port on the loopback interface (bind port 0, read it, close).
@@ -167,27 +169,51 @@ impl Sumo {
             Some(program) => SumoBinary { program: program.clone(), home: super::launch::home_of(program) },
             None => locate_sumo(config.gui)?,
         };
-        // A port picked this way can be taken by someone else before SUMO binds it: retry with another.
+        // A port picked this way can be taken by someone else before SUMO binds it: retry with another. Then
+        // the connection may even reach the other program's socket: the handshake watches the child, so a SUMO
+        // that died on the taken port is noticed at once rather than after the I/O timeout.
         let mut attempt = 0;
         loop {
             attempt += 1;
-            let port = free_port()?;
+            let port = match config.port {
+                Some(port) => port,
+                None => free_port()?,
+            };
             let args = config.command_line(port)?;
             let mut process = SumoProcess::spawn(&binary, &args, config)?;
-            match Self::connect_to_child(&mut process, port, config) {
+            let error = match Self::connect_to_child(&mut process, port, config) {
                 Ok(stream) => {
                     let mut sumo = Sumo::from_stream(stream, port, config.io_timeout, Some(process))?;
-                    sumo.handshake()?;
-                    return Ok(sumo);
-                }
-                Err(e) => {
-                    let port_taken =
-                        process.try_status().is_some() && process.output_tail(20).contains("Address already in use");
-                    if port_taken && attempt < 3 {
-                        continue;
+                    sumo.watch_child = true;
+                    let shaken = sumo.handshake();
+                    sumo.watch_child = false;
+                    match shaken {
+                        Ok(()) => return Ok(sumo),
+                        Err(e) => match sumo.process.take() {
+                            Some(p) => {
+                                process = p;
+                                e
+                            }
+                            None => return Err(e),
+                        },
                     }
-                    return Err(e);
                 }
+                Err(e) => e,
+            };
+            let port_taken = process.wait_for(Duration::from_millis(200)).is_some()
+                && process.output_tail(20).contains("Address already in use");
+            if !port_taken {
+                return Err(error);
+            }
+            if config.port.is_some() {
+                return Err(TraciError::Launch(format!(
+                    "TraCI port {port} is already in use by another program (leave the port unset to pick a free \
+                     one): {}",
+                    process.describe()
+                )));
+            }
+            if attempt >= 3 {
+                return Err(error);
             }
         }
     }
@@ -259,6 +285,7 @@ impl Sumo {
             api_version: 0,
             software: String::new(),
             empty_batch: StepBatch::new(),
+            watch_child: false,
         })
     }
 
@@ -370,6 +397,9 @@ impl Sumo {
         self.stats.messages_sent += 1;
         self.stats.bytes_sent += sent as u64;
 
+        if self.watch_child {
+            self.wait_for_answer(what)?;
+        }
         let mut header = [0u8; 4];
         if let Err(e) = self.stream.read_exact(&mut header) {
             return Err(self.io_failure(e, &format!("waiting for the answer to {what}")));
@@ -391,6 +421,46 @@ impl Sumo {
         self.stats.messages_received += 1;
         self.stats.bytes_received += len as u64;
         Ok(())
+    }
+
+    /// Waits until an answer can be read, in short slices, checking between them that the child process still
+    /// runs: a child that ended means the connection reached some other program (SUMO could not bind the port).
+    fn wait_for_answer(&mut self, what: &str) -> Result<()> {
+        let slice = Duration::from_millis(50).min(self.io_timeout).max(Duration::from_millis(1));
+        let started = Instant::now();
+        let _ = self.stream.set_read_timeout(Some(slice));
+        let outcome = loop {
+            let mut byte = [0u8; 1];
+            match self.stream.peek(&mut byte) {
+                Ok(_) => break Ok(()),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted
+                    ) =>
+                {
+                    if let Some(p) = self.process.as_mut()
+                        && p.try_status().is_some()
+                    {
+                        let why = format!("SUMO ended before answering {what} on port {}: {}", self.port, p.describe());
+                        self.broken = Some(why.clone());
+                        break Err(TraciError::Launch(why));
+                    }
+                    if started.elapsed() >= self.io_timeout {
+                        break Err(self.io_failure(e, &format!("waiting for the answer to {what}")));
+                    }
+                }
+                // Reading will report it.
+                Err(_) => break Ok(()),
+            }
+        };
+        let _ = self.stream.set_read_timeout(Some(self.io_timeout));
+        outcome
+    }
+
+    /// The exit status of the SUMO process this client started, once it has ended (a crash, a kill).
+    pub fn exit_status(&mut self) -> Option<ExitStatus> {
+        self.process.as_mut().and_then(SumoProcess::try_status)
     }
 
     /// Runs `parse` on the last response.

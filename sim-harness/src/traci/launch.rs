@@ -24,6 +24,9 @@ pub struct LaunchConfig {
     pub gui: bool,
     /// SUMO options: `-c cfg` or `-n net -r routes`, `--step-length`, `--seed`, … Not `--remote-port`.
     pub args: Vec<OsString>,
+    /// The TraCI port; `None` (the default) picks a free one and retries on another if SUMO then finds it
+    /// taken. A given port that is in use gives [`TraciError::Launch`] naming it.
+    pub port: Option<u16>,
     /// Working directory of the process (relative paths in `args` resolve against it).
     pub working_dir: Option<PathBuf>,
     /// Also write everything SUMO prints (stdout and stderr) to this file.
@@ -41,6 +44,7 @@ impl Default for LaunchConfig {
             binary: None,
             gui: false,
             args: Vec::new(),
+            port: None,
             working_dir: None,
             log_file: None,
             connect_timeout: Duration::from_secs(10),
@@ -110,6 +114,12 @@ impl LaunchConfig {
         self
     }
 
+    /// Use this TraCI port instead of picking a free one.
+    pub fn port(mut self, port: u16) -> Self {
+        self.port = Some(port);
+        self
+    }
+
     /// Run SUMO in this directory.
     pub fn working_dir(mut self, path: impl Into<PathBuf>) -> Self {
         self.working_dir = Some(path.into());
@@ -133,7 +143,8 @@ impl LaunchConfig {
         let has = |name: &str| self.args.iter().any(|a| a.to_str().is_some_and(|a| a == name));
         if has("--remote-port") {
             return Err(TraciError::Launch(
-                "`--remote-port` is chosen by the client; leave it out of the options".into(),
+                "`--remote-port` is chosen by the client; leave it out of the options (set `LaunchConfig::port` to fix it)"
+                    .into(),
             ));
         }
         let mut args = self.args.clone();
@@ -248,6 +259,39 @@ pub(crate) fn home_of(program: &Path) -> Option<PathBuf> {
     home.join("data").join("xsd").is_dir().then(|| home.to_path_buf())
 }
 
+/// On Linux, has the kernel kill SUMO (SIGKILL) when the thread that started it ends, so that a harness that
+/// is itself killed leaves no SUMO behind: one waiting for its client in `accept()` would wait for ever.
+/// (A SUMO is started, driven and closed on one thread: `closed_loop` and every `eval` job run that way.)
+#[cfg(target_os = "linux")]
+fn end_with_parent(command: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    unsafe extern "C" {
+        fn prctl(option: i32, ...) -> i32;
+        fn getppid() -> i32;
+    }
+    const PR_SET_PDEATHSIG: i32 = 1;
+    const SIGKILL: u64 = 9;
+    let parent = std::process::id() as i32;
+    // SAFETY: between fork and exec only async-signal-safe calls are made (prctl, getppid) and nothing is
+    // allocated; the closure only reads a copied integer.
+    unsafe {
+        command.pre_exec(move || {
+            if prctl(PR_SET_PDEATHSIG, SIGKILL) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The parent may have died before the call: then nothing would deliver the signal (ESRCH, without
+            // allocating).
+            if getppid() != parent {
+                return Err(std::io::Error::from_raw_os_error(3));
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn end_with_parent(_command: &mut Command) {}
+
 /// The last bytes SUMO printed, shared with the threads that drain its pipes.
 #[derive(Debug, Default)]
 pub(crate) struct OutputLog {
@@ -301,6 +345,7 @@ impl SumoProcess {
         if let Some(dir) = &config.working_dir {
             command.current_dir(dir);
         }
+        end_with_parent(&mut command);
         let file = match &config.log_file {
             Some(path) => Some(Arc::new(Mutex::new(
                 std::fs::File::create(path)

@@ -1,0 +1,77 @@
+#!/usr/bin/env bash
+# Soak test: long ω sweeps in real SUMO with the release binary, shield on at 1200, 1800 and 2400 veh/h and
+# shield off at 1200 veh/h, then a table of collisions per run (one run = one ω) and per simulated hour.
+#   scripts/soak.sh [HOURS=10] [OMEGAS=11]
+# Each sweep is `sim-harness eval --duration HOURS*3600 --omegas OMEGAS --shield on|off --demand D` into
+# results/soak/<demand>_shield_<on|off>/ (log beside it); rerunning resumes from the finished jobs. The table
+# is printed and written to results/soak/summary.txt. Exits 1 if a sweep failed (the others still run).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+hours=${1:-10}
+omegas=${2:-11}
+if ! duration=$(awk -v h="$hours" 'BEGIN { if (h !~ /^[0-9]*\.?[0-9]+$/ || h + 0 <= 0) exit 1; printf "%g", h * 3600 }'); then
+  echo "soak.sh: HOURS must be a positive number, got '$hours'" >&2
+  exit 2
+fi
+if ! [[ "$omegas" =~ ^[1-9][0-9]*$ ]]; then
+  echo "soak.sh: OMEGAS must be a positive integer, got '$omegas'" >&2
+  exit 2
+fi
+python=python3
+[[ -x .venv/bin/python ]] && python=.venv/bin/python
+export PATH="$PWD/.venv/bin:$PATH"
+out=results/soak
+mkdir -p "$out"
+cargo build --release -q -p sim-harness
+bin=target/release/sim-harness
+
+failed=0
+sweeps=()
+for run in "1200 on" "1800 on" "2400 on" "1200 off"; do
+  read -r demand shield <<<"$run"
+  name="${demand}_shield_${shield}"
+  sweeps+=("$name")
+  echo "== $name: eval --duration $duration --omegas $omegas --shield $shield --demand $demand" >&2
+  if ! "$bin" eval --duration "$duration" --omegas "$omegas" --shield "$shield" --demand "$demand" \
+      --out "$out/$name" >"$out/$name.log" 2>&1; then
+    echo "soak.sh: $name failed; see $out/$name.log:" >&2
+    tail -n 5 "$out/$name.log" >&2
+    failed=1
+  fi
+done
+
+"$python" - "$out" "$hours" "$omegas" "${sweeps[@]}" <<'PY'
+import json, os, sys
+
+out, hours, omegas, names = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4:]
+head = f"{'sweep':<18} {'veh/h':>6} {'shield':>6} {'runs':>5} {'sim h':>7} {'trips':>8} {'collisions':>10} " \
+       f"{'per run':>8} {'max/run':>8} {'per sim h':>10}"
+lines = [f"soak: {omegas} ω x {hours:g} simulated h per sweep", head]
+for name in names:
+    path = os.path.join(out, name, "report.json")
+    try:
+        report = json.load(open(path))
+    except (OSError, ValueError) as e:
+        lines.append(f"{name:<18} no report ({e})")
+        continue
+    config, records = report["config"], report["records"]
+    runs = len(records)
+    sim_h = runs * config["duration_s"] / 3600.0
+    collisions = [r["collisions"] for r in records]
+    total = sum(collisions)
+    lines.append(
+        f"{name:<18} {config.get('demand_veh_h', 1200):>6g} {('on' if config['shield'] else 'off'):>6} {runs:>5} "
+        f"{sim_h:>7.2f} {sum(r['trips'] for r in records):>8} {total:>10} {total / runs:>8.2f} "
+        f"{max(collisions):>8} {total / sim_h:>10.3f}"
+    )
+text = "\n".join(lines) + "\n"
+print(text, end="")
+tmp = os.path.join(out, f".summary.txt.tmp-{os.getpid()}")
+with open(tmp, "w") as f:
+    f.write(text)
+    f.flush()
+    os.fsync(f.fileno())
+os.replace(tmp, os.path.join(out, "summary.txt"))
+PY
+echo "wrote $out/summary.txt" >&2
+exit "$failed"
