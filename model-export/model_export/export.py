@@ -228,7 +228,10 @@ def compare_backends(actor: Actor, model_bytes: bytes, scenes: Sequence[Scene]) 
                 f"scene {scene.name!r}: torch and onnxruntime differ by {diff:.3e} > {TOLERANCE:.0e} "
                 f"(slot {slot}: torch {from_torch[0, slot]!r}, onnxruntime {from_ort[0, slot]!r})"
             )
-        out_of_range = (from_ort < actor.a_min) | (from_ort > actor.a_max) | ((feeds["node_mask"] == 0) & (from_ort != 0))
+        # A saturated tanh may overshoot ±1 by an ulp in onnxruntime's fast approximation, so the bounds get the
+        # parity tolerance (the runtime clamps advice into them anyway); padding must be exactly 0.
+        out_of_range = ((from_ort < actor.a_min - TOLERANCE) | (from_ort > actor.a_max + TOLERANCE)
+                        | ((feeds["node_mask"] == 0) & (from_ort != 0)))
         if np.any(out_of_range):
             raise ExportError(f"scene {scene.name!r}: output outside [a_min, a_max] or non-zero in a padding slot")
         max_abs_diff = max(max_abs_diff, diff)

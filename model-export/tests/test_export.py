@@ -136,3 +136,23 @@ def test_verify_model_names_a_missing_initializer(exported: Path) -> None:
             init.name = "head.b"
     with pytest.raises(export.ExportError, match="initializer head.bias is missing"):
         export.verify_model(model, actor)
+
+
+def test_a_saturated_actor_exports(tmp_path: Path) -> None:
+    """A trained actor often saturates (full throttle, full braking): onnxruntime's tanh may then overshoot ±1
+    by an ulp, which the bounds check must tolerate (the export crashed a training run on it)."""
+    torch.manual_seed(5)
+    saturated = Actor()
+    with torch.no_grad():
+        # onnxruntime 1.31's tanh returns 1.0000002 at 8.28192 (measured: 2 628 of 2·10⁶ points in [-20, 20]
+        # overshoot, first at 8.24); torch's returns 1.
+        saturated.decoder.weight.zero_()
+        saturated.decoder.bias.fill_(8.28192)
+    checkpoint = tmp_path / "saturated.pt"
+    torch.save(saturated.state_dict(), checkpoint)
+    out = _export(tmp_path, "--checkpoint", str(checkpoint))
+    rng = np.random.default_rng(7)
+    scenes = [random_scene(rng, f"s{i}") for i in range(8)]
+    report = export.compare_backends(saturated.eval(), out.read_bytes(), scenes)
+    values = np.concatenate([np.asarray(v) for v in report.ort_outputs.values()])
+    assert saturated.a_max < values.max() <= saturated.a_max + export.TOLERANCE
