@@ -7,12 +7,11 @@
 //! unauthenticated input never changes ω.
 #![no_main]
 
-use std::collections::VecDeque;
-
 use libfuzzer_sys::arbitrary::{Result, Unstructured};
 use libfuzzer_sys::fuzz_target;
 use rsu_runtime::auth::KeySet;
 use rsu_runtime::graph::{E_MAX, N_MAX};
+use rsu_runtime::link::MemoryLink;
 use rsu_runtime::map::{IntersectionMap, PathGeometry, paper_paths};
 use rsu_runtime::message::{
     AdvisoryKind, Frame, FrameAccumulator, MAX_COBS_FRAME_LEN, Message, OperatorCommand, Powertrain, Sender,
@@ -23,38 +22,9 @@ use rsu_runtime::rsu::{Rsu, RsuConfig};
 
 const TRACKED: usize = 48;
 
-#[derive(Default)]
-struct Link {
-    rx: VecDeque<u8>,
-    tx: Vec<u8>,
-}
-
-impl embedded_io::ErrorType for Link {
-    type Error = core::convert::Infallible;
-}
-impl embedded_io::Read for Link {
-    fn read(&mut self, buf: &mut [u8]) -> core::result::Result<usize, Self::Error> {
-        let n = buf.len().min(self.rx.len());
-        for (slot, byte) in buf.iter_mut().zip(self.rx.drain(..n)) {
-            *slot = byte;
-        }
-        Ok(n)
-    }
-}
-impl embedded_io::ReadReady for Link {
-    fn read_ready(&mut self) -> core::result::Result<bool, Self::Error> {
-        Ok(!self.rx.is_empty())
-    }
-}
-impl embedded_io::Write for Link {
-    fn write(&mut self, buf: &[u8]) -> core::result::Result<usize, Self::Error> {
-        self.tx.extend_from_slice(buf);
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> core::result::Result<(), Self::Error> {
-        Ok(())
-    }
-}
+/// Received bytes beyond its 64 KiB are dropped, as a radio's receive buffer would; the RSU drains at most
+/// `max_read_per_tick` (16 KiB) per tick, and one tick's advisories fit the 16 KiB it writes into.
+type Link = MemoryLink<65536, 16384>;
 
 /// A float that is usually plausible and sometimes anything at all.
 fn float(u: &mut Unstructured<'_>, lo: f32, hi: f32) -> Result<f32> {
@@ -101,7 +71,7 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
     let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
     let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, TRACKED>> =
         Box::new(Rsu::new(&map, actor, RsuConfig::default(), &[0.1, 0.9], keys.clone()));
-    let mut link = Link::default();
+    let mut link = Link::new();
     let mut now_ms: u64 = 1000;
     let mut sequence: u64 = 0;
     let mut last_frame: Vec<u8> = Vec::new();
@@ -111,9 +81,11 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
         match u.int_in_range(0u8..=9)? {
             0 => {
                 let garbage: &[u8] = u.arbitrary()?;
-                link.rx.extend(garbage);
+                let _ = link.receive(garbage);
             }
-            1 => link.rx.extend(last_frame.iter()), // a replay
+            1 => {
+                let _ = link.receive(&last_frame); // a replay
+            }
             2 => {
                 let command = if u.arbitrary()? {
                     OperatorCommand::SetOmega(float(u, 0.0, 1.0)?)
@@ -125,7 +97,7 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
                 if let Ok(bytes) = encode_cobs_frame(&frame, Some(keys.operator_key()), &mut buf) {
                     omega_by_operator = true;
                     last_frame = bytes.to_vec();
-                    link.rx.extend(bytes.iter());
+                    let _ = link.receive(bytes);
                 }
             }
             3 => {
@@ -151,7 +123,7 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
                         bytes[at] ^= u.int_in_range(1u8..=255)?;
                     }
                     last_frame = bytes.to_vec();
-                    link.rx.extend(bytes.iter());
+                    let _ = link.receive(bytes);
                 }
             }
         }
@@ -164,12 +136,12 @@ fn run(u: &mut Unstructured<'_>) -> Result<()> {
 }
 
 fn tick(rsu: &mut Rsu<'_, NativeActor<'_, N_MAX>, N_MAX, E_MAX, TRACKED>, link: &mut Link, keys: &KeySet, now_ms: u64) {
-    let Ok(summary) = rsu.tick(link, now_ms);
+    let summary = rsu.tick(link, now_ms).expect("one tick's advisories fit the link");
     assert!(summary.controlled <= N_MAX);
     assert!(rsu.graph().nodes().len() <= N_MAX);
     let mut accumulator = FrameAccumulator::<MAX_COBS_FRAME_LEN>::new();
     let mut advisories = 0;
-    accumulator.feed(&link.tx, |result| {
+    accumulator.feed(link.sent(), |result| {
         let decoded = result.expect("the RSU writes only well-formed frames");
         let Message::Advisory(advisory) = decoded.frame.message else { panic!("the RSU wrote a non-advisory") };
         assert!(decoded.verify(&keys.vehicle_key(advisory.vehicle_id)), "advisory not under its vehicle's key");
@@ -180,7 +152,7 @@ fn tick(rsu: &mut Rsu<'_, NativeActor<'_, N_MAX>, N_MAX, E_MAX, TRACKED>, link: 
     });
     assert_eq!(advisories, summary.advised + summary.local_planning);
     assert!(advisories <= TRACKED);
-    link.tx.clear();
+    link.clear_sent();
 }
 
 fuzz_target!(|data: &[u8]| {

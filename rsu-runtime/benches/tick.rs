@@ -4,11 +4,10 @@
 //!
 //! `cargo bench -p rsu-runtime --bench tick`
 
-use std::collections::VecDeque;
-
 use criterion::{BatchSize, BenchmarkId, Criterion, criterion_group, criterion_main};
 use rsu_runtime::auth::KeySet;
 use rsu_runtime::graph::{E_MAX, N_MAX};
+use rsu_runtime::link::MemoryLink;
 use rsu_runtime::map::{IntersectionMap, paper_paths};
 use rsu_runtime::message::{
     Frame, MAX_COBS_FRAME_LEN, Message, Powertrain, Sender, VehicleReport, decode_cobs_frame, encode_cobs_frame,
@@ -16,37 +15,8 @@ use rsu_runtime::message::{
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
 use rsu_runtime::rsu::{Rsu, RsuConfig};
 
-#[derive(Default)]
-struct Link {
-    rx: VecDeque<u8>,
-    tx: Vec<u8>,
-}
-impl embedded_io::ErrorType for Link {
-    type Error = core::convert::Infallible;
-}
-impl embedded_io::Read for Link {
-    fn read(&mut self, buf: &mut [u8]) -> Result<usize, Self::Error> {
-        let n = buf.len().min(self.rx.len());
-        for (slot, byte) in buf.iter_mut().zip(self.rx.drain(..n)) {
-            *slot = byte;
-        }
-        Ok(n)
-    }
-}
-impl embedded_io::ReadReady for Link {
-    fn read_ready(&mut self) -> Result<bool, Self::Error> {
-        Ok(!self.rx.is_empty())
-    }
-}
-impl embedded_io::Write for Link {
-    fn write(&mut self, buf: &[u8]) -> Result<usize, Self::Error> {
-        self.tx.extend_from_slice(buf);
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> Result<(), Self::Error> {
-        Ok(())
-    }
-}
+/// Room for 200 report frames (~70 B each) and the advisories of one tick.
+type Link = MemoryLink<16384, 16384>;
 
 /// Report frames of `n` vehicles spread over the 12 movements, each signed with its vehicle's key.
 fn reports(keys: &KeySet, n: u32) -> Vec<u8> {
@@ -106,10 +76,12 @@ fn tick(c: &mut Criterion) {
                     let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
                     let rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64>> =
                         Box::new(Rsu::new(&map, actor, RsuConfig::default(), &[], keys.clone()));
-                    (rsu, Link { rx: bytes.iter().copied().collect(), tx: Vec::with_capacity(8192) })
+                    let mut link = Link::new();
+                    link.receive(&bytes).expect("200 reports fit the link");
+                    (rsu, link)
                 },
                 |(mut rsu, mut link)| {
-                    let Ok(summary) = rsu.tick(&mut link, 1000);
+                    let summary = rsu.tick(&mut link, 1000).expect("the link has room for one tick's advisories");
                     assert_eq!(summary.controlled, N_MAX.min(n as usize));
                     (rsu, link)
                 },

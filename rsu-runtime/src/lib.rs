@@ -15,6 +15,7 @@
 //! | [`model`] | the [`model::Policy`] trait and the native fixed-size RGCN actor (nalgebra, no heap) |
 //! | [`shield`] | the collision-free sanity check before an advisory leaves the RSU |
 //! | [`rsu`] | the 100 ms loop over an embedded-io link with an embedded-hal delay |
+//! | [`link`] | an in-memory embedded-io link (benches, fuzzing, host tests) |
 //! | `onnx`, `tract` | (feature `tract`, std hosts) read weights out of ONNX files; run the ONNX file with tract |
 //!
 //! Without the `std` feature the crate is `#![no_std]` and allocation-free. Capacities are const generics
@@ -30,6 +31,7 @@ compile_error!("the wire and weight formats are little-endian; big-endian target
 
 pub mod auth;
 pub mod graph;
+pub mod link;
 pub mod map;
 pub mod message;
 pub mod model;
