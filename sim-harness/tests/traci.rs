@@ -358,6 +358,12 @@ fn crossing_collision_is_reported() {
     // Under `warn` the record repeats while the vehicles overlap.
     assert!(records.len() >= details.len());
     eprintln!("collision at t = {time}: {c:?}; {} records in all", records.len());
+    // SUMO's warning reaches the client through a pipe read by another thread, possibly after the step's
+    // answer: give it a moment on a busy machine.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while !sumo.output_tail(50).contains("junction collision") && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
     assert!(sumo.output_tail(50).contains("junction collision"), "{}", sumo.output_tail(50));
 }
 
