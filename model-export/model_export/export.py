@@ -208,7 +208,8 @@ def onnxruntime_session(model_bytes: bytes) -> ort.InferenceSession:
     return ort.InferenceSession(model_bytes, sess_options=options, providers=["CPUExecutionProvider"])
 
 
-def compare_backends(actor: Actor, model_bytes: bytes, scenes: Sequence[Scene]) -> ParityReport:
+def compare_backends(actor: Actor, model_bytes: bytes, scenes: Sequence[Scene],
+                     tolerance: float = TOLERANCE) -> ParityReport:
     """Run torch and onnxruntime on every scene; raise ExportError naming the first scene out of tolerance."""
     session = onnxruntime_session(model_bytes)
     torch_outputs: dict[str, list[float]] = {}
@@ -222,15 +223,15 @@ def compare_backends(actor: Actor, model_bytes: bytes, scenes: Sequence[Scene]) 
         if from_ort.shape != contract.OUTPUT_SHAPE or from_ort.dtype != np.float32:
             raise ExportError(f"scene {scene.name!r}: onnxruntime returned {from_ort.dtype} {list(from_ort.shape)}")
         diff = float(np.max(np.abs(from_torch.astype(np.float64) - from_ort.astype(np.float64))))
-        if not diff <= TOLERANCE:  # also catches NaN
+        if not diff <= tolerance:  # also catches NaN
             slot = int(np.argmax(np.abs(from_torch - from_ort)))
             raise ExportError(
-                f"scene {scene.name!r}: torch and onnxruntime differ by {diff:.3e} > {TOLERANCE:.0e} "
+                f"scene {scene.name!r}: torch and onnxruntime differ by {diff:.3e} > {tolerance:.0e} "
                 f"(slot {slot}: torch {from_torch[0, slot]!r}, onnxruntime {from_ort[0, slot]!r})"
             )
         # A saturated tanh may overshoot ±1 by an ulp in onnxruntime's fast approximation, so the bounds get the
         # parity tolerance (the runtime clamps advice into them anyway); padding must be exactly 0.
-        out_of_range = ((from_ort < actor.a_min - TOLERANCE) | (from_ort > actor.a_max + TOLERANCE)
+        out_of_range = ((from_ort < actor.a_min - tolerance) | (from_ort > actor.a_max + tolerance)
                         | ((feeds["node_mask"] == 0) & (from_ort != 0)))
         if np.any(out_of_range):
             raise ExportError(f"scene {scene.name!r}: output outside [a_min, a_max] or non-zero in a padding slot")

@@ -64,6 +64,10 @@ from model_export.td3 import TD3, TD3Config
 EVAL_SEED = 7919
 """Seed of every in-training evaluation: the same traffic each time, so evaluations compare policies only.
 Not `sim-harness eval`'s default (1), so that the final evaluation of a chosen model is on unseen traffic."""
+EVAL_PARITY_TOLERANCE = 1e-4
+"""torch vs onnxruntime, m/s², for the ONNX files of in-training evaluations. Looser than the shipped export's
+1e-5: as training grows the activations, float32 summation order alone reaches ~1.4e-5 on random scenes (it
+stopped a run at step 95k), and an evaluation is judged by the RSU runtime's own outputs anyway."""
 CHECKPOINT_VERSION = 1
 TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
                     "critic_loss", "actor_loss", "updates", "eval_wall_s", "best")
@@ -153,7 +157,7 @@ def export_actor(actor: Actor, path: Path, source: str, seed: int) -> bytes:
     model_bytes = model.SerializeToString()
     scene_rng = np.random.default_rng(seed)
     scenes = [random_scene(scene_rng, f"random-{i}") for i in range(export.RANDOM_PARITY_SCENES)]
-    export.compare_backends(actor, model_bytes, scenes)
+    export.compare_backends(actor, model_bytes, scenes, tolerance=EVAL_PARITY_TOLERANCE)
     export.atomic_write_bytes(path, model_bytes)
     return model_bytes
 
