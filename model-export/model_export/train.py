@@ -64,6 +64,8 @@ from model_export.td3 import TD3, TD3Config
 EVAL_SEED = 7919
 """Seed of every in-training evaluation: the same traffic each time, so evaluations compare policies only.
 Not `sim-harness eval`'s default (1), so that the final evaluation of a chosen model is on unseen traffic."""
+EVAL_ATTEMPTS = 3
+"""Runs of `sim-harness eval` per evaluation before training stops on a failure."""
 EVAL_PARITY_TOLERANCE = 1e-4
 """torch vs onnxruntime, m/s², for the ONNX files of in-training evaluations. Looser than the shipped export's
 1e-5: as training grows the activations, float32 summation order alone reaches ~1.4e-5 on random scenes (it
@@ -178,13 +180,20 @@ def evaluate(agent: TD3, step: int, args: argparse.Namespace, harness: Path) -> 
     else:
         command += ["--duration", str(args.eval_duration)]
     log_path = eval_dir / "eval.log"
-    with open(log_path, "wb") as log:
-        completed = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                   check=False)
-    if completed.returncode != 0:
+    # A job can fail for reasons outside the policy (a SUMO that did not start on a crowded machine); the
+    # harness keeps the finished jobs, so a rerun only repeats the failed ones and gives the same report.
+    for attempt in range(1, EVAL_ATTEMPTS + 1):
+        with open(log_path, "ab") as log:
+            completed = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                       check=False)
+        if completed.returncode == 0:
+            break
         tail = log_path.read_text(errors="replace")[-2000:]
-        raise TrainError(f"evaluation at step {step} failed (exit {completed.returncode}): "
-                         f"{' '.join(command)}\n{tail}")
+        if attempt == EVAL_ATTEMPTS:
+            raise TrainError(f"evaluation at step {step} failed {attempt} times (exit {completed.returncode}): "
+                             f"{' '.join(command)}\n{tail}")
+        print(f"[train] evaluation at step {step} failed (exit {completed.returncode}), retrying the failed jobs: "
+              f"{tail.strip().splitlines()[-1] if tail.strip() else ''}", file=sys.stderr)
     report = json.loads((eval_dir / "report.json").read_text())
     # The scenario's own objective definition: the reference's for its 4-vehicle episodes, the paper's otherwise.
     front = report["fronts"][args.scenario]

@@ -101,3 +101,26 @@ def test_resume_refuses_other_settings(straight: Path) -> None:
     with pytest.raises(train.TrainError, match="settings other than the checkpoint"):
         train.train(train.parse_args([*COMMON[:-2], "--episode-duration", "20", "--steps", "600",
                                       "--out", str(straight), "--resume"]))
+
+
+def test_a_failed_evaluation_is_retried(tmp_path: Path) -> None:
+    """The first `eval` fails (as a SUMO that does not start would); the trainer reruns it and goes on."""
+    flag = tmp_path / "failed-once"
+    wrapper = tmp_path / "flaky-harness"
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        f'if [ "$1" = eval ] && [ ! -e "{flag}" ]; then touch "{flag}"; '
+        'echo "sim-harness: error: 1 of 3 jobs failed (simulated)" >&2; exit 1; fi\n'
+        f'exec "{HARNESS}" "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    threads = torch.get_num_threads()
+    try:
+        state = train.train(train.parse_args([*COMMON, "--harness", str(wrapper), "--steps", "10",
+                                              "--out", str(tmp_path / "run")]))
+    finally:
+        torch.set_num_threads(threads)
+    assert flag.exists()
+    assert len(state.training_rows) >= 1
+    log = (tmp_path / "run" / "evals" / "step0000000" / "eval.log").read_text()
+    assert "failed (simulated)" in log
