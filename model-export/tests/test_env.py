@@ -148,8 +148,10 @@ def test_killed_server_is_a_clear_error(env: IntersectionEnv) -> None:
 
 @needs_harness
 def test_stuck_server_times_out() -> None:
-    with ServeClient(HARNESS, timeout_s=0.5) as client:
+    # Starting SUMO may take longer than 0.5 s on a busy machine: the short timeout applies to the step only.
+    with ServeClient(HARNESS, timeout_s=60.0) as client:
         client.reset("reference", seed=1, omega=0.5, duration_s=0.0, shield=False)
+        client.timeout_s = 0.5
         os.kill(client.pid, signal.SIGSTOP)  # alive but silent: only the read timeout can notice
         start = time.monotonic()
         with pytest.raises(HarnessConnectionError, match=r"no response within 0.5 s.*killed"):
