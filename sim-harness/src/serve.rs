@@ -286,14 +286,9 @@ impl<R: Read, W: Write> Server<'_, R, W> {
         };
         self.send(&Response::Observation(observation))?;
         loop {
-            match self.next()? {
-                None | Some(Request::Close) => return Ok(After::Exit),
-                Some(reset @ Request::Reset { .. }) => return Ok(After::Reset(reset)),
-                Some(Request::Hello { version }) => {
-                    let ready = self.ready(version);
-                    self.send(&ready)?;
-                }
-                Some(Request::Step { actions }) => {
+            match self.next_step()? {
+                Err(after) => return Ok(after),
+                Ok(actions) => {
                     let response = match env.step(&actions) {
                         Ok(transition) => Response::Transition(transition),
                         Err(message) => error(message),
@@ -304,17 +299,28 @@ impl<R: Read, W: Write> Server<'_, R, W> {
         }
     }
 
-    /// Without an episode, until the next `Reset`, `Close` or end of input.
-    fn idle(&mut self) -> Result<After, String> {
+    /// The next `Step`'s actions, answering any `Hello` on the way (the episode and idle loops both need
+    /// this); `Err` when the loop ends instead: `Close`, end of input, or a `Reset`.
+    fn next_step(&mut self) -> Result<Result<Vec<(u32, f32)>, After>, String> {
         loop {
             match self.next()? {
-                None | Some(Request::Close) => return Ok(After::Exit),
-                Some(reset @ Request::Reset { .. }) => return Ok(After::Reset(reset)),
+                None | Some(Request::Close) => return Ok(Err(After::Exit)),
+                Some(reset @ Request::Reset { .. }) => return Ok(Err(After::Reset(reset))),
                 Some(Request::Hello { version }) => {
                     let ready = self.ready(version);
                     self.send(&ready)?;
                 }
-                Some(Request::Step { .. }) => self.send(&error("no episode is running: send Reset"))?,
+                Some(Request::Step { actions }) => return Ok(Ok(actions)),
+            }
+        }
+    }
+
+    /// Without an episode, until the next `Reset`, `Close` or end of input.
+    fn idle(&mut self) -> Result<After, String> {
+        loop {
+            match self.next_step()? {
+                Err(after) => return Ok(after),
+                Ok(_) => self.send(&error("no episode is running: send Reset"))?,
             }
         }
     }
