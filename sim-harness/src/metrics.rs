@@ -11,10 +11,13 @@
 
 use serde::Serialize;
 
-/// CO₂ normalisation of `R_env`, mg/s: a petrol car cruising at 50 km/h emits ≈ 2 000 mg/s, accelerating
-/// hard ≈ 5 000, so `R_env` is of the same order as `R_eff` (the reference's 50 000 mg/s makes the emission
-/// term 20× smaller than the efficiency term and ω nearly irrelevant away from 0).
-pub const CO2_SCALE_MG_S: f64 = 5_000.0;
+/// CO₂ normalisation of `R_env`, mg/s: the reference's 50 g/s. A collision ends an episode, so the penalty
+/// must cost more than the discounted emission term of carrying on, or a policy for small ω learns that
+/// crashing is the cheapest way out: at γ = 0.99 a petrol mean of 4.5 g/s (measured, ω = 1) costs
+/// 4.5/50·100 ≈ 9 < 10. A scale of 5 g/s (tried first, to give both terms the same order) made that
+/// continuation cost ≈ 90: the trained policies crashed in 6 of 10 episodes at ω = 0 and only ω ≥ 0.9 were
+/// collision-free (`onnx/training/README.md`).
+pub const CO2_SCALE_MG_S: f64 = 50_000.0;
 /// A vehicle slower than this counts as standing still, m/s.
 pub const STANDSTILL_MPS: f64 = 0.3;
 /// Penalty of a step with a collision.
@@ -162,6 +165,17 @@ mod tests {
         assert_eq!(speed_score(0.9), 1.0);
         assert_eq!(speed_score(1.0), 1.0);
         assert!((speed_score(1.2) - 0.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_collision_costs_more_than_carrying_on_at_omega_zero() {
+        let gamma = 0.99; // the reference's discount (model-export's TD3Config)
+        let petrol_mean_mg_s = 4_500.0; // measured mean petrol rate at ω = 1, the hardest driving
+        let carrying_on =
+            Reward::of_step(&[VehicleStep { speed_mps: 10.0, co2_mg_s: petrol_mean_mg_s, petrol: true }], 13.89, false)
+                .scalarised(0.0)
+                / (1.0 - gamma);
+        assert!(COLLISION_PENALTY < carrying_on, "collision {COLLISION_PENALTY} vs carrying on forever {carrying_on}");
     }
 
     #[test]
