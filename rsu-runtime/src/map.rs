@@ -21,7 +21,7 @@ pub const MAX_POLYLINE_POINTS: usize = 64;
 const NO_CONFLICT: u8 = u8::MAX;
 
 /// Version of [`MapRepr`]'s layout.
-pub const MAP_FORMAT_VERSION: u8 = 2;
+pub const MAP_FORMAT_VERSION: u8 = 3;
 
 /// Turn of a movement.
 #[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq)]
@@ -76,7 +76,14 @@ pub struct ConflictPoint {
     /// Acute angle between the two centre-lines at a crossing, radians in (0, π/2]; 0 for a merge. The
     /// shallower the crossing, the longer each vehicle's body overlaps the other's lane (see `shield`).
     pub angle_rad: f32,
+    /// For a merge, how far before the point the two centre-lines are already closer than a vehicle width
+    /// ([`FOOTPRINT_WIDTH_M`]), the larger of the two paths' distances, m: two bodies there touch although
+    /// neither has reached the exit lane. 0 for a crossing (its extent follows from `angle_rad`).
+    pub overlap_m: f32,
 }
+
+/// Width of the footprint two converging centre-lines must keep apart, m (twice the graph's half-width).
+pub const FOOTPRINT_WIDTH_M: f32 = 2.0;
 
 /// Serialized form of a map, as written by `sim-harness` (postcard).
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
@@ -167,7 +174,9 @@ impl IntersectionMap {
             let on_path = |p: usize, s: f32| s.is_finite() && s >= 0.0 && s <= repr.paths[p].length_m;
             let angle_ok =
                 c.angle_rad.is_finite() && (0.0..=core::f32::consts::FRAC_PI_2 + 1e-5).contains(&c.angle_rad);
-            if a >= n || b >= n || a == b || !on_path(a, c.s_a_m) || !on_path(b, c.s_b_m) || !angle_ok {
+            let overlap_ok =
+                c.overlap_m.is_finite() && c.overlap_m >= 0.0 && (a >= n || c.overlap_m <= repr.paths[a].length_m);
+            if !overlap_ok || a >= n || b >= n || a == b || !on_path(a, c.s_a_m) || !on_path(b, c.s_b_m) || !angle_ok {
                 return Err(MapError::Conflict(i as u8));
             }
             if pair[a][b] != NO_CONFLICT {
@@ -354,18 +363,46 @@ impl MapBuilder {
                     continue; // diverging movements share a lane, they do not conflict
                 }
                 let point = if ga.exit == gb.exit {
-                    Some((paths[a].exit_m, paths[b].exit_m, ConflictKind::Merge, 0.0))
+                    let overlap = merge_overlap(ga, paths[a].exit_m, gb).max(merge_overlap(gb, paths[b].exit_m, ga));
+                    Some((paths[a].exit_m, paths[b].exit_m, ConflictKind::Merge, 0.0, overlap))
                 } else {
-                    first_crossing(ga, gb).map(|(sa, sb, angle)| (sa, sb, ConflictKind::Crossing, angle))
+                    first_crossing(ga, gb).map(|(sa, sb, angle)| (sa, sb, ConflictKind::Crossing, angle, 0.0))
                 };
-                if let Some((s_a_m, s_b_m, kind, angle_rad)) = point {
-                    let c = ConflictPoint { path_a: a as u8, path_b: b as u8, s_a_m, s_b_m, kind, angle_rad };
+                if let Some((s_a_m, s_b_m, kind, angle_rad, overlap_m)) = point {
+                    let c =
+                        ConflictPoint { path_a: a as u8, path_b: b as u8, s_a_m, s_b_m, kind, angle_rad, overlap_m };
                     conflicts.push(c).map_err(|_| MapError::Capacity)?;
                 }
             }
         }
         IntersectionMap::new(MapRepr { version: MAP_FORMAT_VERSION, speed_limit_mps, paths, conflicts })
     }
+}
+
+/// How far before `merge_s_m` the centre-line of `path` comes within [`FOOTPRINT_WIDTH_M`] of `other`'s
+/// junction part, m (walked back in 0.1 m steps to the stop line).
+fn merge_overlap(path: &PathGeometry, merge_s_m: f32, other: &PathGeometry) -> f32 {
+    const STEP_M: f32 = 0.1;
+    let entry = polyline_length(&path.points[..=path.entry_point]);
+    let junction = &other.points[other.entry_point..=other.exit_point];
+    let mut back = 0.0;
+    while merge_s_m - back - STEP_M >= entry {
+        let (p, _) = path.pose_at(merge_s_m - back - STEP_M);
+        let near = junction.windows(2).any(|w| point_segment_distance(p, w[0], w[1]) < FOOTPRINT_WIDTH_M);
+        if !near {
+            break;
+        }
+        back += STEP_M;
+    }
+    back
+}
+
+/// Distance from `p` to the segment `a`–`b`.
+fn point_segment_distance(p: [f32; 2], a: [f32; 2], b: [f32; 2]) -> f32 {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let len2 = dx * dx + dy * dy;
+    let t = if len2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    libm::hypotf(p[0] - (a[0] + t * dx), p[1] - (a[1] + t * dy))
 }
 
 fn polyline_length(points: &[[f32; 2]]) -> f32 {
@@ -542,6 +579,33 @@ mod tests {
         assert!((s_a - 108.8).abs() < 1e-3, "{s_a}");
         assert!((s_b - 105.6).abs() < 1e-3, "{s_b}");
         assert_eq!(map.conflict(4, 1), Some((s_b, s_a)));
+    }
+
+    /// Converging centre-lines are closer than a car width well before the exit lane: 3–8 m on the paper
+    /// map, the longest for a left turn joining a straight movement (the left turn comes in at a shallow angle).
+    #[test]
+    fn merges_record_how_far_before_the_exit_the_bodies_touch() {
+        let map = IntersectionMap::paper();
+        let merges: heapless::Vec<&ConflictPoint, MAX_CONFLICTS> =
+            map.conflicts().iter().filter(|c| c.kind == ConflictKind::Merge).collect();
+        assert_eq!(merges.len(), 12);
+        for c in &merges {
+            assert!((3.0..8.0).contains(&c.overlap_m), "{c:?}");
+        }
+        for c in map.conflicts().iter().filter(|c| c.kind == ConflictKind::Crossing) {
+            assert_eq!(c.overlap_m, 0.0);
+        }
+        let turn = |c: &ConflictPoint| (map.path(c.path_a).unwrap().turn, map.path(c.path_b).unwrap().turn);
+        let overlap_of = |turns: (Turn, Turn)| {
+            merges.iter().find(|c| turn(c) == turns || turn(c) == (turns.1, turns.0)).unwrap().overlap_m
+        };
+        assert!(overlap_of((Turn::Left, Turn::Straight)) > overlap_of((Turn::Right, Turn::Straight)));
+        let mut repr = map.repr().clone();
+        let k = repr.conflicts.iter().position(|c| c.kind == ConflictKind::Merge).unwrap();
+        repr.conflicts[k].overlap_m = -1.0;
+        assert_eq!(IntersectionMap::new(repr.clone()).unwrap_err(), MapError::Conflict(k as u8));
+        repr.conflicts[k].overlap_m = f32::NAN;
+        assert_eq!(IntersectionMap::new(repr).unwrap_err(), MapError::Conflict(k as u8));
     }
 
     #[test]

@@ -145,6 +145,8 @@ pub struct RsuStats {
     pub over_capacity: u64,
     /// Acceleration advisories sent.
     pub advised: u64,
+    /// Of `advised`: a safe alternative the shield chose because the policy's proposal failed it.
+    pub substituted: u64,
     /// Local-planning advisories sent.
     pub local_planning: u64,
 }
@@ -548,6 +550,7 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
         let mut verdicts = [Verdict::LocalPlanning(LocalPlanningReason::OverCapacity); N];
         if self.config.shield {
             self.shield.check(self.map, &self.graph, &proposed, &mut verdicts);
+            self.stats.substituted += self.shield.substituted() as u64;
         } else {
             self.shield.clamp_only(&self.graph, &proposed, &mut verdicts);
         }

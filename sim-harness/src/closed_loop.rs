@@ -14,7 +14,7 @@
 //! exactly the graph, shield, reward and metrics code of deployment (`sim-harness serve`, `PROTOCOL.md`).
 
 use std::cell::RefCell;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
@@ -81,6 +81,29 @@ pub struct StepRecord {
     pub reward_omega: f64,
 }
 
+/// What the RSU told one vehicle in one decision, and where the vehicle was: the loop keeps the last
+/// [`FORENSICS_DECISIONS`] decisions and, when a vehicle collides, files its records with the collision.
+#[derive(Clone, Debug, Serialize)]
+pub struct ControlRecord {
+    /// Simulation time of the reports the decision used, s.
+    pub time_s: f64,
+    /// SUMO vehicle id.
+    pub vehicle: String,
+    /// SUMO lane and position on it, m.
+    pub lane: String,
+    /// Position on `lane`, m.
+    pub lane_position_m: f64,
+    /// Speed, m/s.
+    pub speed_mps: f64,
+    /// The advised acceleration, m/s², or `None` when told to plan locally.
+    pub accel_mps2: Option<f32>,
+    /// Why the vehicle plans locally, if it does (`ShieldRejected`, `OverCapacity`, …).
+    pub local_planning: Option<String>,
+}
+
+/// Decisions kept for collision forensics (3 s, the shield's horizon).
+pub const FORENSICS_DECISIONS: usize = 30;
+
 /// Everything a run measured.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunResult {
@@ -98,6 +121,9 @@ pub struct RunResult {
     pub trips: Vec<Trip>,
     /// Per-step records.
     pub step_records: Vec<StepRecord>,
+    /// For every vehicle in a collision, what the RSU told it over the last [`FORENSICS_DECISIONS`]
+    /// decisions before the collision (oldest first, vehicles in SUMO's order of the collision).
+    pub collision_forensics: Vec<ControlRecord>,
     /// The SUMO outputs of the run (tripinfo), for cross-checks.
     pub tripinfo: PathBuf,
     /// Wall time of the loop, s.
@@ -110,6 +136,12 @@ pub struct RunResult {
     /// Frames the RSU refused as unauthenticated, tampered, wrong-key or replayed: 0 in a run without an
     /// attacker, since the harness signs every report with the vehicle's key.
     pub auth_failures: u64,
+    /// Acceleration advisories sent.
+    pub advised: u64,
+    /// Of `advised`: safe alternatives the shield chose instead of a failing proposal.
+    pub substituted: u64,
+    /// Local-planning advisories sent.
+    pub local_planning: u64,
 }
 
 impl RunResult {
@@ -254,6 +286,10 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     frame: [u8; MAX_COBS_FRAME_LEN],
     /// RSU vehicle number → (SUMO id, speed) of the vehicles reported in the last step.
     by_number: HashMap<u32, (String, f64)>,
+    /// SUMO id → (lane, position) in the last step, for the forensics.
+    lane_of: HashMap<String, (String, f64)>,
+    /// The last decisions' control records, newest last.
+    recent: VecDeque<Vec<ControlRecord>>,
     now_ms: u64,
     time_s: f64,
     result: RunResult,
@@ -298,6 +334,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             batch: StepBatch::new(),
             frame: [0u8; MAX_COBS_FRAME_LEN],
             by_number: HashMap::new(),
+            lane_of: HashMap::new(),
+            recent: VecDeque::with_capacity(FORENSICS_DECISIONS + 1),
             now_ms: 0,
             time_s: 0.0,
             result: RunResult {
@@ -308,11 +346,15 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 departed: 0,
                 trips: Vec::new(),
                 step_records: Vec::new(),
+                collision_forensics: Vec::new(),
                 tripinfo: prepared.files.tripinfo.clone(),
                 wall_s: 0.0,
                 reports_accepted: 0,
                 reports_implausible: 0,
                 auth_failures: 0,
+                advised: 0,
+                substituted: 0,
+                local_planning: 0,
             },
             started: std::time::Instant::now(),
         })
@@ -338,6 +380,10 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         self.now_ms = now_ms;
         self.time_s = step.time;
         let collided: std::collections::HashSet<&str> = step.colliding.iter().map(String::as_str).collect();
+        for id in &step.colliding {
+            let records = self.recent.iter().flatten().filter(|r| &r.vehicle == id);
+            self.result.collision_forensics.extend(records.cloned());
+        }
         for id in &step.departed {
             if let Some(planned) = self.prepared.plan.get(id) {
                 let key = self.keys.vehicle_key(self.next_id);
@@ -367,6 +413,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         }
         // Reports, through the wire format and the RSU's own decoder.
         self.by_number.clear();
+        self.lane_of.clear();
         let mut vehicle_steps = Vec::with_capacity(step.vehicles.len());
         let mut petrol_co2_mg = 0.0;
         let mut co2_mg = 0.0;
@@ -389,6 +436,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             else {
                 continue;
             };
+            self.lane_of.insert(id.clone(), (lane.clone(), lane_pos));
             let Some(position) = self.prepared.offsets.position(t.planned.path, lane, lane_pos) else { continue };
             let report = VehicleReport {
                 vehicle_id: t.numeric_id,
@@ -438,6 +486,13 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
 
     /// The RSU builds its graph ([`Rsu::observe`]); vehicles it cannot control get their commands now.
     fn observe(&mut self) -> Result<Decided, String> {
+        if self.recent.len() == FORENSICS_DECISIONS {
+            let mut oldest = self.recent.pop_front().unwrap_or_default();
+            oldest.clear();
+            self.recent.push_back(oldest); // reuse its allocation
+        } else {
+            self.recent.push_back(Vec::new());
+        }
         self.apply(Phase::Observe)
     }
 
@@ -448,9 +503,25 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
 
     fn apply(&mut self, phase: Phase) -> Result<Decided, String> {
         let mut decided = Decided::default();
-        let (by_number, batch) = (&self.by_number, &mut self.batch);
+        let (by_number, batch, lane_of) = (&self.by_number, &mut self.batch, &self.lane_of);
+        let records = self.recent.back_mut().ok_or("no decision open")?;
+        let time_s = self.time_s;
         let to_commands = |advisory: &rsu_runtime::message::Advisory| {
             let Some((id, speed)) = by_number.get(&advisory.vehicle_id) else { return Ok(()) };
+            let (lane, lane_position_m) = lane_of.get(id).cloned().unwrap_or_default();
+            let (accel_mps2, local_planning) = match advisory.kind {
+                AdvisoryKind::Accelerate { accel_mps2, .. } => (Some(accel_mps2), None),
+                AdvisoryKind::UseLocalPlanning(reason) => (None, Some(format!("{reason:?}"))),
+            };
+            records.push(ControlRecord {
+                time_s,
+                vehicle: id.clone(),
+                lane,
+                lane_position_m,
+                speed_mps: *speed,
+                accel_mps2,
+                local_planning,
+            });
             match advisory.kind {
                 AdvisoryKind::Accelerate { accel_mps2, .. } => {
                     decided.advised += 1;
@@ -498,6 +569,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             + stats.rejected_time_backwards
             + stats.rejected_jump
             + stats.rejected_table_full;
+        (self.result.advised, self.result.substituted, self.result.local_planning) =
+            (stats.advised, stats.substituted, stats.local_planning);
         self.result.auth_failures = stats.rejected_unauthenticated
             + stats.rejected_tampered
             + stats.rejected_wrong_key

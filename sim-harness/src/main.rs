@@ -336,6 +336,10 @@ enum Command {
         /// A training log; repeat for each seed.
         #[arg(long = "log", required = true)]
         logs: Vec<PathBuf>,
+        /// Steps between the points of the mean when the logs do not share their steps (each log is
+        /// interpolated onto them) [default: the median spacing of the evaluations, to 2 digits].
+        #[arg(long)]
+        grid: Option<f64>,
         /// Output folder.
         #[arg(long, default_value = "results/training")]
         out: PathBuf,
@@ -589,8 +593,8 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Baselines { scenario, duration, seed, fcfs_no_shield, out } => {
             run_baselines(scenario, duration, seed, fcfs_no_shield, &out)?;
         }
-        Command::PlotTraining { logs, out } => {
-            let plots = sim_harness::training::plot_training(&logs, &out)?;
+        Command::PlotTraining { logs, grid, out } => {
+            let plots = sim_harness::training::plot_training(&logs, grid, &out)?;
             for note in &plots.notes {
                 eprintln!("note: {note}");
             }
@@ -710,7 +714,11 @@ fn print_map_summary(scenario: Scenario, built: &sumo_map::SumoMap) {
     );
     for c in map.conflicts() {
         let kind = format!("{:?}", c.kind);
-        println!("  {:>2} x {:>2}  {kind:<8}  s_a {:>7.2}  s_b {:>7.2}", c.path_a, c.path_b, c.s_a_m, c.s_b_m);
+        let shape = match c.kind {
+            ConflictKind::Crossing => format!("angle {:>5.1}°", c.angle_rad.to_degrees()),
+            ConflictKind::Merge => format!("bodies touch {:.1} m before", c.overlap_m),
+        };
+        println!("  {:>2} x {:>2}  {kind:<8}  s_a {:>7.2}  s_b {:>7.2}  {shape}", c.path_a, c.path_b, c.s_a_m, c.s_b_m);
     }
 }
 
@@ -755,7 +763,8 @@ fn fmt_opt(value: Option<f64>, unit: &str) -> String {
     value.map_or_else(|| "n/a".to_string(), |v| format!("{v:.2} {unit}"))
 }
 
-/// Writes run.json (summary and trips), trips.csv and steps.csv, each atomically.
+/// Writes run.json (summary and trips), trips.csv, steps.csv and collisions.csv (what the RSU told each
+/// colliding vehicle over the 3 s before; only the header without a collision), each atomically.
 fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Option<f64>) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let summary = serde_json::json!({
@@ -770,6 +779,11 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         "mean_travel_time_s": r.mean_travel_time_s(),
         "co2_per_petrol_trip_g": r.co2_per_petrol_trip_g(),
         "fairness_gap_s": r.fairness_gap_s(),
+        "advisories": {
+            "advised": r.advised,
+            "substituted_by_the_shield": r.substituted,
+            "local_planning": r.local_planning,
+        },
         "mean_reward": {
             "efficiency": mean(r.step_records.iter().map(|s| s.reward.efficiency)),
             "environment": mean(r.step_records.iter().map(|s| s.reward.environment)),
@@ -782,24 +796,22 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         write_atomically(&path, text.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))
     };
     write("run.json", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?)?;
-    let mut trips = String::from("vehicle,petrol,planned_depart_s,arrival_s,travel_time_s,co2_mg\n");
-    for t in &r.trips {
-        trips += &format!(
-            "{},{},{:.1},{:.1},{:.2},{:.1}\n",
+    let trips = csv("vehicle,petrol,planned_depart_s,arrival_s,travel_time_s,co2_mg", &r.trips, |t| {
+        format!(
+            "{},{},{:.1},{:.1},{:.2},{:.1}",
             t.vehicle,
             t.petrol,
             t.planned_depart_s,
             t.arrival_s,
             t.travel_time_s(),
             t.co2_mg
-        );
-    }
+        )
+    });
     write("trips.csv", trips)?;
-    let mut steps =
-        String::from("time_s,vehicles,advised,mean_speed_mps,petrol_co2_mg,collisions,r_eff,r_env,r_saf,r_omega\n");
-    for s in &r.step_records {
-        steps += &format!(
-            "{:.1},{},{},{:.4},{:.2},{},{:.6},{:.6},{},{:.6}\n",
+    let steps_header = "time_s,vehicles,advised,mean_speed_mps,petrol_co2_mg,collisions,r_eff,r_env,r_saf,r_omega";
+    let steps = csv(steps_header, &r.step_records, |s| {
+        format!(
+            "{:.1},{},{},{:.4},{:.2},{},{:.6},{:.6},{},{:.6}",
             s.time_s,
             s.vehicles,
             s.advised,
@@ -810,9 +822,26 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
             s.reward.environment,
             s.reward.safety,
             s.reward_omega
-        );
+        )
+    });
+    write("steps.csv", steps)?;
+    let forensics_header = "time_s,vehicle,lane,lane_position_m,speed_mps,accel_mps2,local_planning";
+    let forensics = csv(forensics_header, &r.collision_forensics, |c| {
+        let accel = c.accel_mps2.map_or_else(String::new, |a| format!("{a:.3}"));
+        let reason = c.local_planning.as_deref().unwrap_or("");
+        format!("{:.1},{},{},{:.2},{:.2},{accel},{reason}", c.time_s, c.vehicle, c.lane, c.lane_position_m, c.speed_mps)
+    });
+    write("collisions.csv", forensics)
+}
+
+/// A CSV text: `header`, then one line per row.
+fn csv<T>(header: &str, rows: &[T], line: impl Fn(&T) -> String) -> String {
+    let mut text = format!("{header}\n");
+    for row in rows {
+        text += &line(row);
+        text.push('\n');
     }
-    write("steps.csv", steps)
+    text
 }
 
 fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {

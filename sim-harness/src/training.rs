@@ -123,10 +123,11 @@ fn split_csv(line: &str) -> Result<Vec<String>, String> {
     Ok(cells)
 }
 
-/// Mean across seeds at the steps every seed logged, with the 95 % confidence band of the mean.
+/// Mean across seeds, with the 95 % confidence band of the mean, at the steps every seed logged or on a
+/// grid of steps each seed's curve is interpolated onto.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SeedSummary {
-    /// Steps common to all logs, ascending.
+    /// Steps of the summary, ascending.
     pub steps: Vec<f64>,
     /// Mean over seeds at each.
     pub mean: Vec<f64>,
@@ -134,20 +135,52 @@ pub struct SeedSummary {
     pub half_width: Vec<f64>,
 }
 
-/// Summarises `values(log)` over `logs` at their common steps (none when there is no common step).
-pub fn summarise(logs: &[TrainingLog], values: fn(&TrainingLog) -> &[f64]) -> SeedSummary {
-    let common: Vec<f64> = match logs.split_first() {
-        None => Vec::new(),
-        Some((first, rest)) => {
+/// Where the seeds are compared.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Alignment {
+    /// At the steps every log has.
+    SharedSteps,
+    /// At multiples of this many steps up to the shortest log's last evaluation, each log linearly
+    /// interpolated between its two neighbouring evaluations (the trainer evaluates after the first episode
+    /// past each multiple of 5 000, so two seeds rarely share a step).
+    Grid(f64),
+}
+
+/// `log`'s value at `step` by linear interpolation (its steps ascend), `None` outside its range.
+fn interpolate(steps: &[f64], values: &[f64], step: f64) -> Option<f64> {
+    let after = steps.iter().position(|&s| s >= step)?;
+    if steps[after] == step {
+        return Some(values[after]);
+    }
+    let before = after.checked_sub(1)?;
+    let t = (step - steps[before]) / (steps[after] - steps[before]);
+    Some(values[before] + t * (values[after] - values[before]))
+}
+
+/// Summarises `values(log)` over `logs` (none when they have no step in common).
+pub fn summarise(logs: &[TrainingLog], values: fn(&TrainingLog) -> &[f64], alignment: Alignment) -> SeedSummary {
+    let steps: Vec<f64> = match (logs.split_first(), alignment) {
+        (None, _) => Vec::new(),
+        (Some((first, rest)), Alignment::SharedSteps) => {
             first.steps.iter().copied().filter(|s| rest.iter().all(|l| l.steps.contains(s))).collect()
+        }
+        (Some(_), Alignment::Grid(every)) => {
+            let start = logs.iter().map(|l| l.steps[0]).fold(f64::NEG_INFINITY, f64::max);
+            let end = logs.iter().map(|l| l.steps[l.steps.len() - 1]).fold(f64::INFINITY, f64::min);
+            let first = (start / every).ceil() as i64;
+            let last = (end / every).floor() as i64;
+            (first..=last).map(|k| k as f64 * every).collect()
         }
     };
     let n = logs.len();
-    let mut summary = SeedSummary { steps: common.clone(), mean: Vec::new(), half_width: Vec::new() };
-    for step in common {
-        let samples: Vec<f64> =
-            logs.iter().filter_map(|l| l.steps.iter().position(|&s| s == step).map(|i| values(l)[i])).collect();
+    let mut summary = SeedSummary { steps: Vec::new(), mean: Vec::new(), half_width: Vec::new() };
+    for step in steps {
+        let samples: Vec<f64> = logs.iter().filter_map(|l| interpolate(&l.steps, values(l), step)).collect();
+        if samples.len() != n {
+            continue;
+        }
         let mean = samples.iter().sum::<f64>() / n as f64;
+        summary.steps.push(step);
         summary.mean.push(mean);
         if n > 1 {
             let var = samples.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
@@ -155,6 +188,18 @@ pub fn summarise(logs: &[TrainingLog], values: fn(&TrainingLog) -> &[f64]) -> Se
         }
     }
     summary
+}
+
+/// The grid for logs that do not share their steps: the median spacing of their evaluations, rounded to the
+/// nearest of 1, 2, 2.5 and 5 times a power of ten (5 000 for the trainer's schedule).
+pub fn default_grid(logs: &[TrainingLog]) -> f64 {
+    let mut gaps: Vec<f64> = logs.iter().flat_map(|l| l.steps.windows(2).map(|w| w[1] - w[0])).collect();
+    gaps.sort_by(f64::total_cmp);
+    let Some(&median) = gaps.get(gaps.len() / 2) else { return 1.0 };
+    let decade = 10f64.powi(median.log10().floor() as i32);
+    let nice = [1.0, 2.0, 2.5, 5.0, 10.0].map(|m| m * decade);
+    let closest = nice.iter().copied().min_by(|a, b| (a / median).ln().abs().total_cmp(&(b / median).ln().abs()));
+    closest.unwrap_or(median).max(1.0)
 }
 
 /// What [`plot_training`] did.
@@ -169,35 +214,42 @@ pub struct TrainingPlots {
 }
 
 /// Reads the logs and writes `out/training_hypervolume.svg` and `out/training_crashes.svg` (atomically).
-pub fn plot_training(logs: &[PathBuf], out: &Path) -> Result<TrainingPlots, String> {
+pub fn plot_training(logs: &[PathBuf], grid: Option<f64>, out: &Path) -> Result<TrainingPlots, String> {
     if logs.is_empty() {
         return Err("plot-training needs at least one --log".into());
     }
+    if let Some(g) = grid
+        && !(g.is_finite() && g > 0.0)
+    {
+        return Err(format!("--grid must be a positive number of steps, got {g}"));
+    }
     let logs: Vec<TrainingLog> = logs.iter().map(|p| TrainingLog::read(p)).collect::<Result<_, _>>()?;
     let n = logs.len();
-    let common = summarise(&logs, |l| &l.hypervolume).steps.len();
+    let shared = summarise(&logs, |l| &l.hypervolume, Alignment::SharedSteps).steps.len();
     let mut notes = Vec::new();
-    for log in &logs {
-        let left_out = log.steps.len() - common;
-        if left_out > 0 {
-            notes.push(format!(
-                "{}: {left_out} of its {} evaluations are at steps not in every log, so they are drawn on its own \
-                 curve but left out of the mean",
-                log.path.display(),
-                log.steps.len()
-            ));
-        }
+    let alignment = match grid {
+        Some(g) => Alignment::Grid(g),
+        None if logs.iter().all(|l| l.steps.len() == shared) => Alignment::SharedSteps,
+        None => Alignment::Grid(default_grid(&logs)),
+    };
+    if let Alignment::Grid(g) = alignment {
+        notes.push(format!(
+            "the logs do not share all their steps: each is interpolated linearly onto multiples of {g} steps for \
+             the mean (--grid sets the spacing)"
+        ));
     }
-    if common == 0 {
-        notes.push("no step is in every log: only the seeds' own curves are drawn, no mean".into());
+    let points = summarise(&logs, |l| &l.hypervolume, alignment).steps.len();
+    if points == 0 {
+        notes.push("no step is covered by every log: only the seeds' own curves are drawn, no mean".into());
     }
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     // Legend entries are cut at 26 characters: keep these short.
     let seeds = if n == 1 { "1 seed".to_string() } else { format!("{n} seeds") };
-    let (label, band_label) = match (n, notes.is_empty()) {
-        (1, _) => ("mean (1 seed: no band)".to_string(), None),
-        (_, true) => (format!("mean of {n} seeds"), Some(format!("95 % CI of mean, t({} dof)", n - 1))),
-        (_, false) => (format!("mean at {common} shared steps"), Some(format!("95 % CI of mean, t({} dof)", n - 1))),
+    let band_label = (n > 1).then(|| format!("95 % CI of mean, t({} dof)", n - 1));
+    let label = match alignment {
+        _ if n == 1 => "mean (1 seed: no band)".to_string(),
+        Alignment::SharedSteps => format!("mean of {n} seeds"),
+        Alignment::Grid(g) => format!("mean of {n}, every {g} steps"),
     };
     let mut written = Vec::new();
     for (file, title, y_label, values) in [
@@ -213,7 +265,7 @@ pub fn plot_training(logs: &[PathBuf], out: &Path) -> Result<TrainingPlots, Stri
             .iter()
             .map(|l| Series { label: l.label(), xs: l.steps.clone(), mean: values(l).to_vec(), lo: vec![], hi: vec![] })
             .collect();
-        let s = summarise(&logs, values);
+        let s = summarise(&logs, values, alignment);
         let summary = Series {
             label: label.clone(),
             lo: s.mean.iter().zip(&s.half_width).map(|(m, h)| m - h).collect(),

@@ -91,6 +91,30 @@ fn proc_stat(pid: u32) -> Option<(String, char, u32)> {
     Some((comm, state, ppid))
 }
 
+/// Whether `pid` holds an established TCP connection (SUMO has accepted the harness's TraCI client), from
+/// its socket inodes in /proc/PID/fd and their states in /proc/net/tcp{,6}: killing SUMO before that tests
+/// start-up, not a SUMO dying mid-run, and on a loaded machine start-up can take seconds.
+fn connected(pid: u32) -> bool {
+    let Ok(fds) = std::fs::read_dir(format!("/proc/{pid}/fd")) else { return false };
+    let inodes: Vec<String> = fds
+        .flatten()
+        .filter_map(|fd| std::fs::read_link(fd.path()).ok())
+        .filter_map(|target| {
+            let t = target.to_string_lossy().into_owned();
+            t.strip_prefix("socket:[").and_then(|r| r.strip_suffix(']')).map(str::to_string)
+        })
+        .collect();
+    ["/proc/net/tcp", "/proc/net/tcp6"].iter().any(|table| {
+        std::fs::read_to_string(table).is_ok_and(|text| {
+            text.lines().skip(1).any(|line| {
+                let cells: Vec<&str> = line.split_whitespace().collect();
+                // `st` 01 is ESTABLISHED; the inode is the tenth column.
+                cells.len() > 9 && cells[3] == "01" && inodes.iter().any(|i| i == cells[9])
+            })
+        })
+    })
+}
+
 /// Waits until `check` gives a value, failing after `limit` with `what`.
 fn wait_until<T>(limit: Duration, what: &str, mut check: impl FnMut() -> Option<T>) -> T {
     let deadline = Instant::now() + limit;
@@ -139,7 +163,8 @@ fn sumo_killed_mid_run_names_the_run_and_the_signal() {
     let log = dir.0.join("run.log");
     let mut child = spawn(&["run", "--duration", "3600", "--omega", "0.25", "--out", out.to_str().unwrap()], &log);
     let sumo = wait_until(Duration::from_secs(60), "SUMO to start", || sumo_children(child.id()).first().copied());
-    std::thread::sleep(Duration::from_millis(500));
+    wait_until(Duration::from_secs(60), "SUMO to accept the connection", || connected(sumo).then_some(()));
+    std::thread::sleep(Duration::from_millis(200));
     kill(sumo);
     let killed = Instant::now();
     let code = wait(&mut child, Duration::from_secs(20));
@@ -165,7 +190,8 @@ fn sumo_killed_in_one_eval_job_keeps_the_others_for_the_rerun() {
         out.join("jobs/w000_e0000.json").is_file().then_some(())
     });
     let sumo = wait_until(Duration::from_secs(30), "job 1's SUMO", || sumo_children(child.id()).first().copied());
-    std::thread::sleep(Duration::from_millis(300));
+    wait_until(Duration::from_secs(60), "job 1's SUMO to accept the connection", || connected(sumo).then_some(()));
+    std::thread::sleep(Duration::from_millis(200));
     kill(sumo);
     let code = wait(&mut child, Duration::from_secs(120));
     let text = std::fs::read_to_string(dir.0.join("first.log")).unwrap();

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use common::harness;
 
-use sim_harness::training::{TrainingLog, summarise};
+use sim_harness::training::{Alignment, TrainingLog, default_grid, summarise};
 
 fn dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("rsu-training-{}-{name}", std::process::id()));
@@ -80,12 +80,12 @@ fn mean_and_band_are_those_of_the_seeds() {
     let d = dir("numbers");
     let logs: Vec<TrainingLog> =
         (0..3).map(|k| TrainingLog::read(&write(&d, &format!("s{k}.csv"), &seed_log(k, &[0, 500]))).unwrap()).collect();
-    let s = summarise(&logs, |l| &l.hypervolume);
+    let s = summarise(&logs, |l| &l.hypervolume, Alignment::SharedSteps);
     assert_eq!(s.steps, [0.0, 500.0]);
     // Hypervolumes at step 500: 5, 6, 7: mean 6, s = 1, t(0.975, 2) = 4.3027.
     assert!((s.mean[1] - 6.0).abs() < 1e-12);
     assert!((s.half_width[1] - 4.3027 / 3f64.sqrt()).abs() < 1e-9, "{:?}", s.half_width);
-    let one = summarise(&logs[..1], |l| &l.hypervolume);
+    let one = summarise(&logs[..1], |l| &l.hypervolume, Alignment::SharedSteps);
     assert_eq!(one.mean, [0.0, 5.0]);
     assert!(one.half_width.is_empty());
 }
@@ -104,8 +104,10 @@ fn one_seed_has_no_band_and_says_so() {
     assert!(legend_texts(&svg).contains("mean (1 seed: no band)"), "{}", legend_texts(&svg));
 }
 
+/// The trainer evaluates after the first episode past each multiple of 5 000 steps, so seeds rarely share a
+/// step: each is interpolated onto a common grid for the mean.
 #[test]
-fn different_steps_are_aligned_on_the_shared_ones() {
+fn different_steps_are_interpolated_onto_a_grid() {
     let d = dir("aligned");
     let a = write(&d, "a.csv", &seed_log(0, &[0, 100, 200, 300]));
     let b = write(&d, "b.csv", &seed_log(1, &[0, 200, 300, 400]));
@@ -120,11 +122,24 @@ fn different_steps_are_aligned_on_the_shared_ones() {
         out.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{err}");
-    assert!(err.contains("a.csv: 1 of its 4 evaluations") && err.contains("left out of the mean"), "{err}");
+    assert!(err.contains("interpolated linearly onto multiples of 100 steps"), "{err}");
     let svg = std::fs::read_to_string(out.join("training_crashes.svg")).unwrap();
-    assert!(legend_texts(&svg).contains("mean at 3 shared steps"), "{}", legend_texts(&svg));
+    assert!(legend_texts(&svg).contains("mean of 2, every 100 steps"), "{}", legend_texts(&svg));
     let logs = [TrainingLog::read(&a).unwrap(), TrainingLog::read(&b).unwrap()];
-    assert_eq!(summarise(&logs, |l| &l.collisions).steps, [0.0, 200.0, 300.0]);
+    assert_eq!(default_grid(&logs), 100.0);
+    // Up to the shorter log's end; b at step 100 is halfway between its evaluations at 0 (1.0) and 200 (3.0).
+    let s = summarise(&logs, |l| &l.hypervolume, Alignment::Grid(100.0));
+    assert_eq!(s.steps, [0.0, 100.0, 200.0, 300.0]);
+    assert!((s.mean[1] - (1.0 + 2.0) / 2.0).abs() < 1e-12, "{:?}", s.mean);
+    assert_eq!(summarise(&logs, |l| &l.collisions, Alignment::SharedSteps).steps, [0.0, 200.0, 300.0]);
+    // Trainer-like steps round to the schedule's 5 000.
+    let c = write(&d, "c.csv", &seed_log(0, &[0, 5381, 10328, 15082]));
+    let e = write(&d, "e.csv", &seed_log(1, &[0, 5579, 10101, 15300]));
+    assert_eq!(default_grid(&[TrainingLog::read(&c).unwrap(), TrainingLog::read(&e).unwrap()]), 5000.0);
+    let (code, err) =
+        harness(&["plot-training", "--log", a.to_str().unwrap(), "--grid", "0", "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("--grid must be a positive number"), "{err}");
 }
 
 #[test]
