@@ -1,16 +1,22 @@
 """TD3 (Fujimoto, van Hoof and Meger, 2018) on typed vehicle graphs, ω-conditioned.
 
 The hyperparameters are the reference's (reference-implementation.md §12): Adam 3·10⁻⁴ for both networks,
-batch 256, γ = 0.99, τ = 0.005, target policy noise N(0, 0.2²) clipped to ±0.5 m/s² (absolute, not scaled by
-the action bound), policy delay 2, exploration noise N(0, 0.5²) m/s², 25 000 uniform-random start steps and one
-update per environment step after them.
+batch 256, γ = 0.99, τ = 0.005, policy delay 2, exploration noise N(0, 0.5²) m/s², 25 000 uniform-random start
+steps and one update per environment step after them, with two measured departures. The reference's target
+policy noise, N(0, 0.2²) clipped to ±0.5 m/s², is absolute where Fujimoto et al. scale it by the action bound
+(N(0, 1²) clipped to ±2.5 m/s² for ±5 m/s²): so small a smoothing barely regularises the critic over actions,
+and with it the critic loss of two of four reference-scenario runs grew from ~0.4 by ×400 and ×8 000 within
+30–50k steps (from 55k and 80k steps on; a third had doubled by 110k), while Q of the actor's actions rose far
+above any return its crawling policy could earn (onnx/training/README.md). The
+critic's gradient norm is also clipped at 10, so that a burst of large TD errors (a −10 collision, a
+bootstrap from a far-off state) moves it a bounded step.
 
 One update, read top to bottom:
 
-1. target action  ã' = clip(π'(s') + clip(ε, −0.5, 0.5), a_min, a_max),  ε ~ N(0, 0.2²) per vehicle;
+1. target action  ã' = clip(π'(s') + clip(ε, −2.5, 2.5), a_min, a_max),  ε ~ N(0, 1²) per vehicle;
 2. target         y = r + γ·(1 − d)·min(Q1'(s', ã'), Q2'(s', ã')),  d = terminated (truncation bootstraps);
    an s' without vehicles has V(s') = 0: nothing is left to control, and the critic's mean over no nodes is 0;
-3. critic loss    MSE(Q1(s, a), y) + MSE(Q2(s, a), y);
+3. critic loss    MSE(Q1(s, a), y) + MSE(Q2(s, a), y), its gradient clipped to norm 10;
 4. every `policy_delay` critic updates: actor loss −mean Q1(s, π(s)), then Polyak averaging of both targets.
 
 ω is not an argument anywhere: it travels inside each graph (`CompactGraph.omega`), so s, s' and the reward of
@@ -36,15 +42,17 @@ from model_export.replay import Batch
 
 @dataclass(frozen=True)
 class TD3Config:
-    """The reference's TD3 hyperparameters (accelerations in m/s²)."""
+    """The reference's TD3 hyperparameters (accelerations in m/s²), but Fujimoto's target smoothing and a
+    clipped critic gradient (see the module docs)."""
 
     actor_lr: float = 3e-4
     critic_lr: float = 3e-4
     batch_size: int = 256
     gamma: float = 0.99
     tau: float = 0.005
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
+    policy_noise: float = 1.0
+    noise_clip: float = 2.5
+    critic_grad_norm: float = 10.0
     policy_delay: int = 2
     exploration_noise: float = 0.5
     start_steps: int = 25_000
@@ -126,6 +134,7 @@ class TD3:
         critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.critic_grad_norm, foreach=True)
         self.critic_optimizer.step()
         self.critic_updates += 1
 
