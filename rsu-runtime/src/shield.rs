@@ -222,8 +222,9 @@ impl<const N: usize> Shield<N> {
             for (c, &a) in candidates[1..].iter_mut().zip(alternatives.iter()) {
                 *c = self.clamp(a, vehicle.speed_mps);
             }
-            // The alternatives closest to what the policy wanted first (a stable sort keeps ties in order).
-            candidates[1..].sort_unstable_by(|a, b| (a - proposal).abs().total_cmp(&(b - proposal).abs()));
+            // The alternatives closest to what the policy wanted first; of two as close, the lower acceleration.
+            candidates[1..]
+                .sort_unstable_by(|a, b| (a - proposal).abs().total_cmp(&(b - proposal).abs()).then(a.total_cmp(b)));
             let mut verdict = Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected);
             for (k, &accel) in candidates.iter().enumerate() {
                 let mut trajectory = [0.0; HORIZON_STEPS + 1];
