@@ -118,6 +118,8 @@ fn init_link() -> Option<&'static mut Loopback<LINK_BYTES>> {
 #[expect(clippy::mut_from_ref, reason = "the `&mut` is the singleton's static, not a reborrow of `map`")]
 fn init_rsu(map: &'static IntersectionMap, keys: KeySet) -> Option<&'static mut RoadsideUnit> {
     let policy = NativeActor::new(EMBEDDED_WEIGHTS.view());
+    // Replay state in RAM only (`Rsu::new`): QEMU's mps2-an500 has no flash to write. On the board,
+    // `Rsu::with_store` with a `StateStore` over a flash sector keeps the operator's sequence across resets.
     cortex_m::singleton!(: RoadsideUnit = Rsu::new(map, policy, RsuConfig::default(), &PRESETS, keys))
 }
 

@@ -1,6 +1,6 @@
 //! The RSU loop on a std host over a TCP socket, with simulated vehicles on the other end.
 //!
-//! `cargo run -p rsu-runtime --features std --example rsu_tcp [-- SECONDS [KEY_FILE]]`
+//! `cargo run -p rsu-runtime --features std --example rsu_tcp [-- SECONDS [KEY_FILE|- [STATE_FILE]]]`
 //!
 //! The RSU side is exactly the firmware's: `Rsu::run` over an embedded-io link, an embedded-hal delay and a
 //! clock. The vehicle side drives a handful of cars along the paper map's paths, reports every 100 ms as
@@ -8,7 +8,10 @@
 //! advisory's tag, follows acceleration advisories and keeps its speed on "use local planning".
 //!
 //! Keys: `KEY_FILE` holds 64 bytes (master key, operator key; `head -c 64 /dev/urandom > rsu.keys`); without
-//! it a fresh random key set is made for the run. No key is in the source.
+//! it (or with `-`) a fresh random key set is made for the run. No key is in the source.
+//!
+//! Replay state: with `STATE_FILE` the operator's and the advisories' sequence numbers are kept there
+//! ([`FileStore`]) and a rerun continues them; without it they live in memory only.
 
 use std::io::{Read as _, Write as _};
 use std::net::{TcpListener, TcpStream};
@@ -23,6 +26,7 @@ use rsu_runtime::message::{
 };
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
 use rsu_runtime::rsu::{Clock, Rsu, RsuConfig};
+use rsu_runtime::state::FileStore;
 
 /// A TCP stream as an embedded-io link.
 struct TcpLink(TcpStream);
@@ -173,9 +177,13 @@ fn vehicles(mut stream: TcpStream, ticks: u64, keys: KeySet, start: Instant) -> 
 
 fn main() -> std::io::Result<()> {
     let seconds: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(3);
-    let keys = match std::env::args().nth(2) {
-        Some(path) => KeySet::from_bytes(&std::fs::read(&path)?)
-            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{path}: {e}")))?,
+    let keys = match std::env::args().nth(2).filter(|a| a != "-") {
+        Some(path) => {
+            let bytes =
+                std::fs::read(&path).map_err(|e| std::io::Error::new(e.kind(), format!("key file {path}: {e}")))?;
+            KeySet::from_bytes(&bytes)
+                .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("key file {path}: {e}")))?
+        }
         None => KeySet::derive(&random_secret()),
     };
     let ticks = seconds * 10;
@@ -190,13 +198,27 @@ fn main() -> std::io::Result<()> {
     stream.set_nodelay(true)?;
     let map = IntersectionMap::paper();
     let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
-    let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64>> =
-        Box::new(Rsu::new(&map, actor, RsuConfig::default(), &[0.2, 0.5, 0.8], keys));
+    let presets = [0.2, 0.5, 0.8];
     let mut link = TcpLink(stream);
-    rsu.run(&mut link, &mut StdDelay, &mut StdClock(start), Some(ticks))
-        .map_err(|rsu_runtime::rsu::RsuError::Link(e)| e)?;
+    let stats = match std::env::args().nth(3) {
+        Some(path) => {
+            let store = FileStore::new(path);
+            let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64, FileStore>> =
+                Box::new(Rsu::with_store(&map, actor, RsuConfig::default(), &presets, keys, store.clone())?);
+            println!("replay state in {}: {:?}", store.path().display(), rsu.persistent_state());
+            rsu.run(&mut link, &mut StdDelay, &mut StdClock(start), Some(ticks))
+                .map_err(|rsu_runtime::rsu::RsuError::Link(e)| e)?;
+            rsu.stats()
+        }
+        None => {
+            let mut rsu: Box<Rsu<'_, _, N_MAX, E_MAX, 64>> =
+                Box::new(Rsu::new(&map, actor, RsuConfig::default(), &presets, keys));
+            rsu.run(&mut link, &mut StdDelay, &mut StdClock(start), Some(ticks))
+                .map_err(|rsu_runtime::rsu::RsuError::Link(e)| e)?;
+            rsu.stats()
+        }
+    };
     let (advised, local) = client.join().map_err(|_| std::io::Error::other("vehicle thread panicked"))??;
-    let stats = rsu.stats();
     println!(
         "RSU: {} ticks, {} reports, {} advisories, {} local-planning, {} frames refused as unauthenticated, \
          tampered, wrong-key or replayed; vehicles received {advised} advisories, {local} local-planning",

@@ -15,6 +15,7 @@
 //! | [`model`] | the [`model::Policy`] trait and the native fixed-size RGCN actor (nalgebra, no heap) |
 //! | [`shield`] | the collision-free sanity check before an advisory leaves the RSU |
 //! | [`rsu`] | the 100 ms loop over an embedded-io link with an embedded-hal delay |
+//! | [`state`] | replay state that survives a restart (operator and advisory sequence numbers) |
 //! | [`link`] | an in-memory embedded-io link (benches, fuzzing, host tests) |
 //! | `onnx`, `tract` | (feature `tract`, std hosts) read weights out of ONNX files; run the ONNX file with tract |
 //!
@@ -37,6 +38,7 @@ pub mod message;
 pub mod model;
 pub mod rsu;
 pub mod shield;
+pub mod state;
 pub mod tensor;
 pub mod weights;
 

@@ -20,8 +20,9 @@
 //! Replays are caught with bounded state because freshness bounds them: a sender's last sequence number is
 //! kept for `max_report_age_ms + max_clock_skew_ms` after its last frame, and a replay of anything older is
 //! not fresh. (Vehicles and RSU share a time base, GNSS time in the field, as IEEE 1609.2's freshness
-//! checks assume.) Operator commands carry no timestamp: the operator's sequence number is kept for the
-//! RSU's lifetime.
+//! checks assume.) Operator commands carry no timestamp: the operator's sequence number is stored in the
+//! RSU's [`StateStore`] before a command is applied, so it survives restarts (see [`crate::state`]), and so
+//! does the advisory sequence.
 //!
 //! Two reports of one vehicle in one tick: the later one (higher sequence) wins, the earlier is counted as
 //! superseded; a verbatim duplicate is a replay.
@@ -39,6 +40,7 @@ use crate::message::{
 };
 use crate::model::Policy;
 use crate::shield::{Shield, ShieldConfig, Verdict};
+use crate::state::{ADVISORY_BLOCK, PersistentState, StateStore, Volatile};
 
 /// Most ω presets (deployable Pareto policies) an RSU holds.
 pub const MAX_POLICIES: usize = 16;
@@ -139,6 +141,11 @@ pub struct RsuStats {
     pub operator_commands: u64,
     /// Operator commands refused (unknown policy index).
     pub rejected_operator: u64,
+    /// Authentic operator commands refused because their sequence number could not be stored.
+    pub rejected_unpersisted: u64,
+    /// Failed writes of the advisory sequence reservation (advisories go on; after a restart a vehicle
+    /// may then see reused numbers and plan locally until they pass its last).
+    pub state_store_failures: u64,
     /// Vehicles dropped for silence.
     pub stale_dropped: u64,
     /// Local-planning advisories for vehicles beyond the `N` nearest the junction.
@@ -180,6 +187,9 @@ pub enum Rejection {
     Jump,
     /// `SelectPolicy` with an index the RSU has no policy for.
     UnknownPolicy,
+    /// An operator command whose sequence number the [`StateStore`] failed to store: applying it would
+    /// let it be replayed after a restart.
+    NotPersisted,
 }
 
 /// The latest accepted report of a vehicle.
@@ -218,8 +228,9 @@ pub enum RsuError<E> {
     Link(E),
 }
 
-/// The roadside unit.
-pub struct Rsu<'m, P, const N: usize, const E: usize, const T: usize> {
+/// The roadside unit: map `'m`, policy `P`, at most `N` controlled vehicles and `E` edges, `T` tracked
+/// senders, replay state in `S`.
+pub struct Rsu<'m, P, const N: usize, const E: usize, const T: usize, S = Volatile> {
     map: &'m IntersectionMap,
     /// Half-width of the square that holds the map's paths, plus [`MAP_MARGIN_M`].
     extent_m: f32,
@@ -235,14 +246,41 @@ pub struct Rsu<'m, P, const N: usize, const E: usize, const T: usize> {
     operator_sequence: u64,
     /// Sequence number of the next advisory.
     sequence: u64,
+    /// Advisory numbers below this are covered by the stored state.
+    reserved: u64,
+    store: S,
     accumulator: FrameAccumulator<MAX_COBS_FRAME_LEN>,
     stats: RsuStats,
 }
 
 impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m, P, N, E, T> {
-    /// An RSU for `map` running `policy`; `policies` are the ω presets operators may select by index;
-    /// `keys` authenticate vehicles and the operator (configuration, never compiled in).
+    /// An RSU for `map` running `policy` whose replay state lives only in memory ([`Volatile`]: for
+    /// simulation and tests); `policies` are the ω presets operators may select by index; `keys`
+    /// authenticate vehicles and the operator (configuration, never compiled in).
     pub fn new(map: &'m IntersectionMap, policy: P, config: RsuConfig, policies: &[f32], keys: KeySet) -> Self {
+        match Self::with_store(map, policy, config, policies, keys, Volatile) {
+            Ok(rsu) => rsu,
+            Err(never) => match never {},
+        }
+    }
+}
+
+impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize, S: StateStore> Rsu<'m, P, N, E, T, S> {
+    /// [`Rsu::new`] with its replay state in `store`: continues the operator's and the advisories'
+    /// sequences where the last run left them, and reserves the first block of advisory numbers. Fails
+    /// if the store cannot be read or written: an RSU that cannot keep replay state must not start.
+    pub fn with_store(
+        map: &'m IntersectionMap,
+        policy: P,
+        config: RsuConfig,
+        policies: &[f32],
+        keys: KeySet,
+        mut store: S,
+    ) -> Result<Self, S::Error> {
+        let state = store.load()?;
+        let sequence = state.advisory_sequence.max(1);
+        let reserved = sequence.saturating_add(ADVISORY_BLOCK);
+        store.store(&PersistentState { operator_sequence: state.operator_sequence, advisory_sequence: reserved })?;
         let (a_min, a_max) = policy.bounds();
         let mut presets = Vec::new();
         for &w in policies.iter().filter(|w| (0.0..=1.0).contains(*w)).take(MAX_POLICIES) {
@@ -250,7 +288,7 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
         }
         let omega = if (0.0..=1.0).contains(&config.omega) { config.omega } else { 0.5 };
         let longest = (0..map.path_count()).filter_map(|p| map.path(p as u8)).map(|p| p.length_m).fold(0.0, f32::max);
-        Self {
+        Ok(Self {
             map,
             extent_m: longest + MAP_MARGIN_M,
             policy,
@@ -261,11 +299,18 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
             omega,
             policies: presets,
             peers: Vec::new(),
-            operator_sequence: 0,
-            sequence: 1,
+            operator_sequence: state.operator_sequence,
+            sequence,
+            reserved,
+            store,
             accumulator: FrameAccumulator::new(),
             stats: RsuStats::default(),
-        }
+        })
+    }
+
+    /// The replay state as it stands (what the store holds, or will after the next reservation).
+    pub fn persistent_state(&self) -> PersistentState {
+        PersistentState { operator_sequence: self.operator_sequence, advisory_sequence: self.reserved }
     }
 
     /// Counters.
@@ -321,6 +366,7 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
             Rejection::TimeBackwards => &mut s.rejected_time_backwards,
             Rejection::Jump => &mut s.rejected_jump,
             Rejection::UnknownPolicy => &mut s.rejected_operator,
+            Rejection::NotPersisted => &mut s.rejected_unpersisted,
         };
         *counter += 1;
     }
@@ -342,6 +388,9 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
                 if sequence <= self.operator_sequence {
                     return Err(Rejection::Replayed);
                 }
+                // Stored before applied: a restart in between leaves the command unapplied, never replayable.
+                let state = PersistentState { operator_sequence: sequence, advisory_sequence: self.reserved };
+                self.store.store(&state).map_err(|_| Rejection::NotPersisted)?;
                 self.operator_sequence = sequence;
                 self.apply_command(command)
             }
@@ -469,6 +518,16 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize> Rsu<'m
                 let _ = self.accept(m, now_ms); // counted in the stats
             });
             self.accumulator = accumulator;
+        }
+        // A tick sends at most one advisory per tracked sender (N controlled, the rest told to plan locally).
+        let most = (N + T) as u64;
+        if self.sequence.saturating_add(most) > self.reserved {
+            let reserved = self.sequence.saturating_add(most).saturating_add(ADVISORY_BLOCK);
+            let state = PersistentState { operator_sequence: self.operator_sequence, advisory_sequence: reserved };
+            match self.store.store(&state) {
+                Ok(()) => self.reserved = reserved,
+                Err(_) => self.stats.state_store_failures += 1,
+            }
         }
         // `decide` borrows the RSU; the emitter gets its own copy of the keys and the sequence counter.
         let keys = self.keys.clone();
@@ -1181,6 +1240,136 @@ mod tests {
         assert_eq!(advisories(&mut link, &tx.keys).len(), T);
         std::println!("one tick, 200 reports, N_MAX = {N_MAX}: {elapsed:?} (debug build)");
         assert!(elapsed < std::time::Duration::from_secs(5), "one tick took {elapsed:?}");
+    }
+
+    /// A store shared between an RSU and its restarted successor, counting writes; `fail` makes the next
+    /// loads and stores fail.
+    #[derive(Clone, Default)]
+    struct SharedStore(std::rc::Rc<core::cell::RefCell<(Option<PersistentState>, usize, bool)>>);
+    impl StateStore for SharedStore {
+        type Error = &'static str;
+        fn load(&mut self) -> Result<PersistentState, Self::Error> {
+            let inner = self.0.borrow();
+            if inner.2 { Err("flash read failed") } else { Ok(inner.0.unwrap_or_default()) }
+        }
+        fn store(&mut self, state: &PersistentState) -> Result<(), Self::Error> {
+            let mut inner = self.0.borrow_mut();
+            if inner.2 {
+                return Err("flash write failed");
+            }
+            inner.0 = Some(*state);
+            inner.1 += 1;
+            Ok(())
+        }
+    }
+    impl SharedStore {
+        fn writes(&self) -> usize {
+            self.0.borrow().1
+        }
+        fn set_failing(&self, failing: bool) {
+            self.0.borrow_mut().2 = failing;
+        }
+    }
+
+    type Restartable<'m> = Rsu<'m, Constant, 4, 12, 16, SharedStore>;
+
+    fn boot<'m>(map: &'m IntersectionMap, tx: &Senders, store: &SharedStore) -> Box<Restartable<'m>> {
+        let rsu = Rsu::with_store(map, Constant(0.0), RsuConfig::default(), &[0.3], tx.keys.clone(), store.clone());
+        Box::new(rsu.unwrap())
+    }
+
+    /// The sequence numbers of the advisories the RSU wrote.
+    fn advisory_sequences<const B: usize>(link: &mut Link<B>) -> std::vec::Vec<u64> {
+        let mut out = std::vec::Vec::new();
+        let mut acc = FrameAccumulator::<MAX_COBS_FRAME_LEN>::new();
+        acc.feed(&link.tx, |m| out.push(m.unwrap().frame.sequence));
+        link.tx.clear();
+        out
+    }
+
+    #[test]
+    fn an_operator_command_replayed_after_a_restart_is_refused() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let store = SharedStore::default();
+        let mut rsu = boot(&map, &tx, &store);
+        let command = tx.command(OperatorCommand::SetOmega(0.9));
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&command).as_result(), 1000), Ok(()));
+        assert_eq!(rsu.omega(), 0.9);
+        drop(rsu);
+        // Power cycle: ω is back to the configured 0.5, and the recorded command cannot move it again.
+        let mut rsu = boot(&map, &tx, &store);
+        assert_eq!(rsu.omega(), 0.5);
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&command).as_result(), 2000), Err(Rejection::Replayed));
+        assert_eq!(rsu.omega(), 0.5);
+        // The operator's next command is taken.
+        let next = tx.command(OperatorCommand::SelectPolicy(0));
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&next).as_result(), 2000), Ok(()));
+        assert_eq!(rsu.omega(), 0.3);
+        // The same RSU without a store (Volatile) would have taken the replay: that is what the store is for.
+        let mut forgetful = tx.rsu::<_, 4, 12, 16>(&map, Constant(0.0), RsuConfig::default(), &[]);
+        assert_eq!(forgetful.accept(decode_cobs_frame_copy(&command).as_result(), 2000), Ok(()));
+    }
+
+    #[test]
+    fn a_command_that_cannot_be_stored_is_not_applied_and_a_store_that_cannot_load_stops_the_start() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let store = SharedStore::default();
+        let mut rsu = boot(&map, &tx, &store);
+        store.set_failing(true);
+        let command = tx.command(OperatorCommand::SetOmega(0.9));
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&command).as_result(), 1000), Err(Rejection::NotPersisted));
+        assert_eq!(rsu.omega(), 0.5);
+        assert_eq!((rsu.stats().rejected_unpersisted, rsu.stats().operator_commands), (1, 0));
+        // Vehicles are still served while the store is down.
+        let mut link = SmallLink::new();
+        link.push(&tx.report(report(1, 1, 50.0)));
+        assert_eq!(rsu.tick(&mut *link, 1000).unwrap().controlled, 1);
+        let start = Rsu::<'_, Constant, 4, 12, 16, SharedStore>::with_store(
+            &map,
+            Constant(0.0),
+            RsuConfig::default(),
+            &[],
+            tx.keys.clone(),
+            store.clone(),
+        );
+        assert_eq!(start.err(), Some("flash read failed"));
+        // Once the store works again, the command (never applied, its number never stored) is taken.
+        store.set_failing(false);
+        assert_eq!(rsu.accept(decode_cobs_frame_copy(&command).as_result(), 1000), Ok(()));
+        assert_eq!(rsu.omega(), 0.9);
+    }
+
+    #[test]
+    fn advisory_numbers_keep_rising_across_restarts_with_one_write_per_block() {
+        let map = paper();
+        let mut tx = Senders::new();
+        let store = SharedStore::default();
+        let mut rsu = boot(&map, &tx, &store);
+        assert_eq!(store.writes(), 1, "the first block is reserved at start");
+        let mut link = SmallLink::new();
+        let mut before = std::vec::Vec::new();
+        for tick in 0..50u64 {
+            for id in 0..3 {
+                link.push(&tx.report(report_at(id, id as u8 * 3, 20.0 + tick as f32 * 0.5, 1000 + 100 * tick)));
+            }
+            rsu.tick(&mut *link, 1000 + 100 * tick).unwrap();
+            before.extend(advisory_sequences(&mut link));
+        }
+        assert_eq!(before.len(), 150);
+        assert!(before.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(store.writes(), 1, "150 advisories fit the first block");
+        let last = *before.last().unwrap();
+        drop(rsu);
+        let mut rsu = boot(&map, &tx, &store);
+        link.push(&tx.report(report_at(0, 0, 60.0, 6000)));
+        rsu.tick(&mut *link, 6000).unwrap();
+        let after = advisory_sequences(&mut link);
+        assert_eq!(after.len(), 1);
+        assert!(after[0] > last, "{} after a restart, {last} before", after[0]);
+        assert!(after[0] <= ADVISORY_BLOCK + 1);
+        assert_eq!(rsu.persistent_state().advisory_sequence, after[0] + ADVISORY_BLOCK);
     }
 
     const TAG_LEN_FOR_TESTS: usize = crate::auth::TAG_LEN;
