@@ -79,7 +79,7 @@ def test_episode_round_trip_paper_truncates() -> None:
 
 @needs_harness
 def test_reference_episode_terminates() -> None:
-    # The reference's 4 vehicles leave long before its 100 s: `terminated`, not `truncated`.
+    # The reference's 4 vehicles leave long before its 100 s, or crash: `terminated`, not `truncated`.
     with IntersectionEnv(scenario="reference", omega=1.0, harness=HARNESS) as env:
         obs, _ = env.reset(seed=1)
         assert obs["graph"].nodes.shape == (4, contract.NODE_FEATURES)
@@ -87,9 +87,11 @@ def test_reference_episode_terminates() -> None:
         while not (terminated or truncated):
             obs, reward, terminated, truncated, info = env.step(np.full(contract.N_MAX, 2.0, np.float32))
             assert np.isfinite(reward).all() and obs in env.observation_space
-            arrivals += info["arrivals"] + info["collisions"]
+            assert info["collisions"] == 0 or terminated, "a crash ends the episode"
+            arrivals += info["arrivals"]
         assert terminated and not truncated and info["time_s"] < 100.0
-        assert arrivals >= 1
+        # Either the last step crashed or every vehicle arrived.
+        assert info["collisions"] > 0 or arrivals == 4
 
 
 @needs_harness

@@ -220,6 +220,7 @@ pub struct Prepared {
     offsets: LaneOffsets,
     plan: HashMap<String, PlannedVehicle>,
     speed_limit: f64,
+    ends_at_collision: bool,
     work_dir: PathBuf,
     gui: bool,
 }
@@ -233,7 +234,16 @@ impl Prepared {
         let offsets = LaneOffsets::from_net(&files.net, &sumo_map.lanes)?;
         let plan: HashMap<String, PlannedVehicle> = files.vehicles.iter().map(|v| (v.id.clone(), v.clone())).collect();
         let speed_limit = f64::from(sumo_map.map.speed_limit_mps());
-        Ok(Self { files, sumo_map, offsets, plan, speed_limit, work_dir: config.work_dir.clone(), gui: config.gui })
+        Ok(Self {
+            files,
+            sumo_map,
+            offsets,
+            plan,
+            speed_limit,
+            ends_at_collision: config.spec.ends_at_collision,
+            work_dir: config.work_dir.clone(),
+            gui: config.gui,
+        })
     }
 
     /// The generated files.
@@ -598,6 +608,9 @@ pub fn run<P: Policy<N_MAX, E_MAX>>(config: &LoopConfig, policy: P) -> Result<Ru
         let decided = state.decide()?;
         let record = state.record(&step, &decided);
         state.result.step_records.push(record);
+        if step.collisions > 0 && prepared.ends_at_collision {
+            break;
+        }
     }
     state.finish()
 }
@@ -697,7 +710,8 @@ pub struct Transition {
     pub observation: Observation,
     /// `[R_eff, R_env, R_saf]` of the step.
     pub reward: [f64; 3],
-    /// Every planned vehicle has departed and left the network.
+    /// The step had a collision (for a learner a crash is absorbing: it ends the episode in every scenario,
+    /// so its cost includes the future it forfeits), or every planned vehicle has departed and left.
     pub terminated: bool,
     /// The scenario's duration is over.
     pub truncated: bool,
@@ -798,7 +812,10 @@ impl<'s> Env<'s> {
             }
         };
         let truncated = self.state.result.steps >= self.state.prepared.steps();
-        let terminated = step.vehicles == 0 && self.state.departed == self.state.prepared.plan.len();
+        // A crash ends the episode: were it to go on, the crashed vehicles' last reports would stay in the
+        // graph for the RSU's staleness bound without a penalty, and a crash would cost only its own step.
+        let terminated =
+            step.collisions > 0 || (step.vehicles == 0 && self.state.departed == self.state.prepared.plan.len());
         if truncated || terminated {
             self.end();
         }

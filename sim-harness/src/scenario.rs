@@ -330,6 +330,9 @@ pub struct ScenarioSpec {
     pub horizon_steps: u32,
     /// SUMO's reaction to a collision.
     pub collision_action: CollisionAction,
+    /// A run ends at the step with its first collision (the reference's episodes do, so its crash count is
+    /// one per crashed episode); otherwise the traffic flows on and collisions are counted to the end.
+    pub ends_at_collision: bool,
     /// Vehicle-type parameters.
     pub vehicle: VehicleParams,
     /// Where the committed scenarios live (`scenarios/<name>/<name>.net.xml`, `.nod.xml`, `.edg.xml`).
@@ -352,6 +355,7 @@ impl ScenarioSpec {
             petrol_emission_class: PAPER_PETROL_CLASS.into(),
             horizon_steps: 3600 * STEPS_PER_SECOND,
             collision_action: CollisionAction::Remove,
+            ends_at_collision: false,
             vehicle: VehicleParams::default(),
             scenarios_dir: sumo_map::default_scenarios_dir(),
         }
@@ -365,6 +369,7 @@ impl ScenarioSpec {
             demand: Demand::Episode(EpisodeDemand::default()),
             petrol_emission_class: REFERENCE_PETROL_CLASS.into(),
             horizon_steps: 1000,
+            ends_at_collision: true,
             ..Self::paper()
         }
     }

@@ -83,3 +83,63 @@ fn shield_off_is_reported_and_runs() {
     assert!(result.step_records.iter().all(|s| s.reward.efficiency.is_finite() && s.reward.environment <= 0.0));
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// Full throttle for every vehicle: with the shield off, the reference's four cars collide in the junction.
+struct FullThrottle;
+
+impl<const N: usize, const E: usize> rsu_runtime::model::Policy<N, E> for FullThrottle {
+    type Error = core::convert::Infallible;
+    fn infer(&mut self, _: &rsu_runtime::graph::Graph<N, E>, out: &mut [f32; N]) -> Result<(), Self::Error> {
+        *out = [5.0; N];
+        Ok(())
+    }
+    fn bounds(&self) -> (f32, f32) {
+        (-5.0, 5.0)
+    }
+}
+
+#[test]
+fn a_collision_ends_a_reference_episode_and_a_learners_episode() {
+    use sim_harness::closed_loop::{Env, Prepared};
+    let mut crashed = 0;
+    for seed in 1..=6u64 {
+        let dir = work_dir(&format!("crash-{seed}"));
+        let config = LoopConfig {
+            spec: ScenarioSpec::reference(),
+            seed,
+            omega: 1.0,
+            shield: false,
+            work_dir: dir.clone(),
+            gui: false,
+        };
+        let result = run(&config, FullThrottle).expect("closed loop runs");
+        if result.collisions > 0 {
+            crashed += 1;
+            // The run stopped at the step of its first collision: one crash per crashed episode.
+            assert_eq!(result.collisions, result.step_records.last().unwrap().collisions, "seed {seed}");
+            assert!(result.steps < 1000, "seed {seed}: ran on for {} steps after a crash", result.steps);
+            assert_eq!(result.step_records.len(), result.steps);
+        }
+        // The learner's environment: the transition with the collision is the terminal one.
+        let prepared = Prepared::new(&config).unwrap();
+        let (mut env, mut observation) = Env::reset(&prepared, &config, -5.0, 5.0).unwrap();
+        let mut saw_collision = false;
+        loop {
+            let actions: Vec<(u32, f32)> = observation.vehicles.iter().map(|&id| (id, 5.0)).collect();
+            let transition = env.step(&actions).unwrap();
+            if transition.info.collisions > 0 {
+                saw_collision = true;
+                assert!(transition.terminated, "seed {seed}: a collision did not end the episode");
+                assert_eq!(transition.reward[2], -10.0);
+            }
+            if transition.terminated || transition.truncated {
+                break;
+            }
+            observation = transition.observation;
+        }
+        assert!(env.done() && env.step(&[]).is_err(), "seed {seed}: stepping past the end");
+        assert_eq!(saw_collision, result.collisions > 0, "seed {seed}: run and env disagree");
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    assert!(crashed >= 2, "full throttle crashed only {crashed} of 6 reference episodes: the test shows nothing");
+}
