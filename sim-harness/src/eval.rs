@@ -31,6 +31,7 @@ use crate::metrics::TripMetrics;
 use crate::pareto::{self, Clustering, LinearFit, Point};
 use crate::scenario::{self, ScenarioSpec};
 use crate::sumo_map;
+use crate::table::{csv, write_output};
 
 /// Version of `report.json`'s layout.
 pub const REPORT_VERSION: u32 = 1;
@@ -705,20 +706,15 @@ fn opt(v: Option<f64>) -> String {
 /// Writes report.json, per_omega.csv and front.csv into `out`, each atomically.
 pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
-    let write = |name: &str, text: String| {
-        let path = out.join(name);
-        write_atomically(&path, text.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))
-    };
+    let write = |name: &str, text: String| write_output(out, name, &text);
     write("report.json", serde_json::to_string_pretty(report).map_err(|e| e.to_string())?)?;
     let on_front = |i: usize, f: &Front| f.indices.contains(&i);
-    let mut csv = String::from(
-        "omega,episodes,mean_speed_mps,mean_petrol_co2_g_s,ref_mean_speed_mps,ref_mean_co2_mg_s,r_eff,r_env,r_saf,\
-         r_omega,collisions,crashes_per_1000_episodes,trips,petrol_trips,electric_trips,mean_travel_time_s,\
-         co2_per_petrol_trip_g,fairness_gap_s,paper_front,reference_front\n",
-    );
-    for r in &report.records {
-        csv += &format!(
-            "{:.4},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{}\n",
+    let header = "omega,episodes,mean_speed_mps,mean_petrol_co2_g_s,ref_mean_speed_mps,ref_mean_co2_mg_s,r_eff,\
+                  r_env,r_saf,r_omega,collisions,crashes_per_1000_episodes,trips,petrol_trips,electric_trips,\
+                  mean_travel_time_s,co2_per_petrol_trip_g,fairness_gap_s,paper_front,reference_front";
+    let per_omega = csv(header, &report.records, |r| {
+        format!(
+            "{:.4},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{}",
             r.omega,
             r.episodes,
             opt(r.mean_speed_mps),
@@ -739,32 +735,29 @@ pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
             opt(r.fairness_gap_s),
             on_front(r.index, &report.fronts.paper),
             on_front(r.index, &report.fronts.reference),
-        );
-    }
-    write("per_omega.csv", csv)?;
-    let mut front = String::from("definition,rank,omega,efficiency,emission,cluster,fairness_gap_s\n");
-    for (name, f) in [("paper", &report.fronts.paper), ("reference", &report.fronts.reference)] {
-        for (rank, (&i, p)) in f.indices.iter().zip(&f.points).enumerate() {
-            let cluster = if name == "paper" {
-                report
-                    .clusters
-                    .labels
-                    .get(rank)
-                    .and_then(|&l| report.clusters.names.get(l))
-                    .cloned()
-                    .unwrap_or_default()
-            } else {
-                String::new()
-            };
-            front += &format!(
-                "{name},{rank},{:.4},{:.6},{:.6},{cluster},{}\n",
+        )
+    });
+    write("per_omega.csv", per_omega)?;
+    let cluster_of = |rank: usize| {
+        let label = report.clusters.labels.get(rank)?;
+        report.clusters.names.get(*label).cloned()
+    };
+    let ranked =
+        [("paper", &report.fronts.paper), ("reference", &report.fronts.reference)].into_iter().flat_map(|(name, f)| {
+            f.indices.iter().zip(&f.points).enumerate().map(move |(rank, (&i, p))| (name, rank, i, p))
+        });
+    let front =
+        csv("definition,rank,omega,efficiency,emission,cluster,fairness_gap_s", ranked, |(name, rank, i, p)| {
+            // K-means groups the paper front's policies only.
+            let cluster = if name == "paper" { cluster_of(rank).unwrap_or_default() } else { String::new() };
+            format!(
+                "{name},{rank},{:.4},{:.6},{:.6},{cluster},{}",
                 report.records[i].omega,
                 p.0,
                 p.1,
                 opt(report.records[i].fairness_gap_s)
-            );
-        }
-    }
+            )
+        });
     write("front.csv", front)
 }
 

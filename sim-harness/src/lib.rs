@@ -13,6 +13,7 @@ pub mod scenario;
 pub mod scenes;
 pub mod serve;
 pub mod sumo_map;
+pub mod table;
 pub mod traci;
 pub mod training;
 pub mod xml;

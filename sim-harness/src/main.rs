@@ -28,6 +28,7 @@ use sim_harness::eval::{self, EvalConfig, EvalScenario};
 use sim_harness::scenario::ScenarioSpec;
 use sim_harness::scenes;
 use sim_harness::sumo_map::{self, Scenario};
+use sim_harness::table::{csv, write_output};
 
 #[derive(Parser)]
 #[command(name = "sim-harness", version, about = "Closed-loop harness and host tools for the RSU runtime")]
@@ -791,10 +792,7 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
             "omega": mean(r.step_records.iter().map(|s| s.reward_omega)),
         },
     });
-    let write = |name: &str, text: String| {
-        let path = out.join(name);
-        write_atomically(&path, text.as_bytes()).map_err(|e| format!("writing {}: {e}", path.display()))
-    };
+    let write = |name: &str, text: String| write_output(out, name, &text);
     write("run.json", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?)?;
     let trips = csv("vehicle,petrol,planned_depart_s,arrival_s,travel_time_s,co2_mg", &r.trips, |t| {
         format!(
@@ -835,15 +833,6 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
 }
 
 /// A CSV text: `header`, then one line per row.
-fn csv<T>(header: &str, rows: &[T], line: impl Fn(&T) -> String) -> String {
-    let mut text = format!("{header}\n");
-    for row in rows {
-        text += &line(row);
-        text.push('\n');
-    }
-    text
-}
-
 fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
     let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     (n > 0).then(|| sum / n as f64)
