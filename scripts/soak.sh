@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Soak test: long ω sweeps in real SUMO with the release binary, shield on at 1200, 1800 and 2400 veh/h and
-# shield off at 1200 veh/h, then a table of collisions per run (one run = one ω) and per simulated hour.
+# shield off at 1200 veh/h, then a table of collisions per run (one run = one ω) and per simulated hour, and of
+# runs that stalled (gridlock: no trip finished for 120 s).
 #   scripts/soak.sh [HOURS=10] [OMEGAS=11]
 # Each sweep is `sim-harness eval --duration HOURS*3600 --omegas OMEGAS --shield on|off --demand D` into
 # results/soak/<demand>_shield_<on|off>/ (log beside it); rerunning resumes from the finished jobs. The table
@@ -45,7 +46,7 @@ import json, os, sys
 
 out, hours, omegas, names = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4:]
 head = f"{'sweep':<18} {'veh/h':>6} {'shield':>6} {'runs':>5} {'sim h':>7} {'trips':>8} {'collisions':>10} " \
-       f"{'per run':>8} {'max/run':>8} {'per sim h':>10}"
+       f"{'per run':>8} {'max/run':>8} {'per sim h':>10} {'stalled':>8}"
 lines = [f"soak: {omegas} ω x {hours:g} simulated h per sweep", head]
 for name in names:
     path = os.path.join(out, name, "report.json")
@@ -62,7 +63,7 @@ for name in names:
     lines.append(
         f"{name:<18} {config.get('demand_veh_h', 1200):>6g} {('on' if config['shield'] else 'off'):>6} {runs:>5} "
         f"{sim_h:>7.2f} {sum(r['trips'] for r in records):>8} {total:>10} {total / runs:>8.2f} "
-        f"{max(collisions):>8} {total / sim_h:>10.3f}"
+        f"{max(collisions):>8} {total / sim_h:>10.3f} {sum(r.get('stalled_episodes', 0) for r in records):>8}"
     )
 text = "\n".join(lines) + "\n"
 print(text, end="")

@@ -104,6 +104,11 @@ pub struct ControlRecord {
 /// Decisions kept for collision forensics (3 s, the shield's horizon).
 pub const FORENSICS_DECISIONS: usize = 30;
 
+/// A run is stalled once vehicles have been in the network for this long without one trip finishing, s. A
+/// trip of the paper scenario takes 10–20 s and a busy junction finishes one every few seconds, so two
+/// minutes without one is a gridlock (or a policy that parks everybody), not a queue.
+pub const STALL_AFTER_S: f64 = 120.0;
+
 /// Everything a run measured.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunResult {
@@ -124,6 +129,11 @@ pub struct RunResult {
     /// For every vehicle in a collision, what the RSU told it over the last [`FORENSICS_DECISIONS`]
     /// decisions before the collision (oldest first, vehicles in SUMO's order of the collision).
     pub collision_forensics: Vec<ControlRecord>,
+    /// When the run first stalled ([`STALL_AFTER_S`] without a finished trip while vehicles were in the
+    /// network), s; `None` if it never did.
+    pub stalled_at_s: Option<f64>,
+    /// Every vehicle in the network when the run stalled, and what the RSU last told it.
+    pub stall_forensics: Vec<ControlRecord>,
     /// The SUMO outputs of the run (tripinfo), for cross-checks.
     pub tripinfo: PathBuf,
     /// Wall time of the loop, s.
@@ -300,6 +310,8 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     lane_of: HashMap<String, (String, f64)>,
     /// The last decisions' control records, newest last.
     recent: VecDeque<Vec<ControlRecord>>,
+    /// Simulation time of the last finished trip or empty network, s.
+    progress_s: f64,
     now_ms: u64,
     time_s: f64,
     result: RunResult,
@@ -346,6 +358,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             by_number: HashMap::new(),
             lane_of: HashMap::new(),
             recent: VecDeque::with_capacity(FORENSICS_DECISIONS + 1),
+            progress_s: 0.0,
             now_ms: 0,
             time_s: 0.0,
             result: RunResult {
@@ -357,6 +370,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 trips: Vec::new(),
                 step_records: Vec::new(),
                 collision_forensics: Vec::new(),
+                stalled_at_s: None,
+                stall_forensics: Vec::new(),
                 tripinfo: prepared.files.tripinfo.clone(),
                 wall_s: 0.0,
                 reports_accepted: 0,
@@ -420,6 +435,13 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                     co2_mg: t.co2_mg,
                 });
             }
+        }
+        if arrivals > 0 || step.vehicles.is_empty() {
+            self.progress_s = step.time;
+        } else if self.result.stalled_at_s.is_none() && step.time - self.progress_s >= STALL_AFTER_S {
+            // The last decision's records hold every vehicle the RSU saw, and what it told each.
+            self.result.stalled_at_s = Some(step.time);
+            self.result.stall_forensics = self.recent.back().cloned().unwrap_or_default();
         }
         // Reports, through the wire format and the RSU's own decoder.
         self.by_number.clear();

@@ -224,6 +224,10 @@ pub struct JobResult {
     pub collisions: usize,
     /// Steps with a collision.
     pub crash_steps: usize,
+    /// When the run stalled ([`closed_loop::STALL_AFTER_S`]), s. (Absent from job files written before
+    /// stalls were detected.)
+    #[serde(default)]
+    pub stalled_at_s: Option<f64>,
     /// Finished trips.
     pub trips: Vec<TripSummary>,
     /// Wall time of the closed loop, s.
@@ -246,6 +250,7 @@ impl JobResult {
             reward_sums: [0.0; 4],
             collisions: r.collisions,
             crash_steps: r.step_records.iter().filter(|s| s.collisions > 0).count(),
+            stalled_at_s: r.stalled_at_s,
             trips: Vec::new(),
             wall_s: r.wall_s,
         };
@@ -314,6 +319,10 @@ pub struct OmegaRecord {
     pub crash_steps: usize,
     /// Collision events per 1000 episodes.
     pub crashes_per_1000_episodes: f64,
+    /// Episodes that stalled: vehicles in the network and no trip finished for
+    /// [`closed_loop::STALL_AFTER_S`] (a gridlock). (Absent from reports written before stalls were detected.)
+    #[serde(default)]
+    pub stalled_episodes: usize,
     /// Finished trips.
     pub trips: usize,
     /// Petrol trips.
@@ -369,6 +378,7 @@ impl OmegaRecord {
             collisions,
             crash_steps: count(|j| j.crash_steps),
             crashes_per_1000_episodes: ratio(collisions as f64 * 1000.0, jobs.len()).unwrap_or(0.0),
+            stalled_episodes: jobs.iter().filter(|j| j.stalled_at_s.is_some()).count(),
             trips: per_trip.trips,
             petrol_trips: per_trip.petrol_trips,
             electric_trips: per_trip.trips - per_trip.petrol_trips,
@@ -711,10 +721,11 @@ pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
     let on_front = |i: usize, f: &Front| f.indices.contains(&i);
     let header = "omega,episodes,mean_speed_mps,mean_petrol_co2_g_s,ref_mean_speed_mps,ref_mean_co2_mg_s,r_eff,\
                   r_env,r_saf,r_omega,collisions,crashes_per_1000_episodes,trips,petrol_trips,electric_trips,\
-                  mean_travel_time_s,co2_per_petrol_trip_g,fairness_gap_s,paper_front,reference_front";
+                  mean_travel_time_s,co2_per_petrol_trip_g,fairness_gap_s,paper_front,reference_front,\
+                  stalled_episodes";
     let per_omega = csv(header, &report.records, |r| {
         format!(
-            "{:.4},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{}",
+            "{:.4},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{},{}",
             r.omega,
             r.episodes,
             opt(r.mean_speed_mps),
@@ -735,6 +746,7 @@ pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
             opt(r.fairness_gap_s),
             on_front(r.index, &report.fronts.paper),
             on_front(r.index, &report.fronts.reference),
+            r.stalled_episodes,
         )
     });
     write("per_omega.csv", per_omega)?;

@@ -424,6 +424,15 @@ fn run(cli: Cli) -> Result<(), String> {
                 .map_err(|e| format!("run at ω {omega} (seed {}, {} veh/h): {e}", sim.seed, sim.demand))?;
             let demand = (sim.scenario == ScenarioName::Paper).then_some(sim.demand);
             write_run(&out, &result, demand)?;
+            if let Some(t) = result.stalled_at_s {
+                eprintln!(
+                    "sim-harness: warning: the run stalled at t = {t:.1} s: no trip finished for {} s with {} vehicles \
+                     in the network (their state and last advice: {})",
+                    closed_loop::STALL_AFTER_S,
+                    result.stall_forensics.len(),
+                    out.join("stall.csv").display()
+                );
+            }
             println!(
                 "{} steps in {:.1} s ({:.0} steps/s); {} trips, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions; wrote {}",
                 result.steps,
@@ -750,6 +759,16 @@ fn print_eval_summary(report: &eval::Report, out: &std::path::Path) {
             cluster.map_or("", String::as_str)
         );
     }
+    for r in report.records.iter().filter(|r| r.stalled_episodes > 0) {
+        eprintln!(
+            "sim-harness: warning: ω {:.3}: {} of {} episodes stalled (no trip finished for {} s with vehicles in the \
+             network; `run` at that ω writes their state to stall.csv)",
+            r.omega,
+            r.stalled_episodes,
+            r.episodes,
+            closed_loop::STALL_AFTER_S
+        );
+    }
     println!("wrote {}", out.join("report.json").display());
 }
 
@@ -764,8 +783,9 @@ fn fmt_opt(value: Option<f64>, unit: &str) -> String {
     value.map_or_else(|| "n/a".to_string(), |v| format!("{v:.2} {unit}"))
 }
 
-/// Writes run.json (summary and trips), trips.csv, steps.csv and collisions.csv (what the RSU told each
-/// colliding vehicle over the 3 s before; only the header without a collision), each atomically.
+/// Writes run.json (summary and trips), trips.csv, steps.csv, collisions.csv (what the RSU told each
+/// colliding vehicle over the 3 s before; only the header without a collision) and stall.csv (every vehicle
+/// in the network when the run stalled, if it did), each atomically.
 fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Option<f64>) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let summary = serde_json::json!({
@@ -775,6 +795,7 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         "steps": r.steps,
         "wall_s": r.wall_s,
         "collisions": r.collisions,
+        "stalled_at_s": r.stalled_at_s,
         "departed": r.departed,
         "trips": r.trips.len(),
         "mean_travel_time_s": r.mean_travel_time_s(),
@@ -823,16 +844,16 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         )
     });
     write("steps.csv", steps)?;
-    let forensics_header = "time_s,vehicle,lane,lane_position_m,speed_mps,accel_mps2,local_planning";
-    let forensics = csv(forensics_header, &r.collision_forensics, |c| {
+    let control_header = "time_s,vehicle,lane,lane_position_m,speed_mps,accel_mps2,local_planning";
+    let control_line = |c: &closed_loop::ControlRecord| {
         let accel = c.accel_mps2.map_or_else(String::new, |a| format!("{a:.3}"));
         let reason = c.local_planning.as_deref().unwrap_or("");
         format!("{:.1},{},{},{:.2},{:.2},{accel},{reason}", c.time_s, c.vehicle, c.lane, c.lane_position_m, c.speed_mps)
-    });
-    write("collisions.csv", forensics)
+    };
+    write("collisions.csv", csv(control_header, &r.collision_forensics, control_line))?;
+    write("stall.csv", csv(control_header, &r.stall_forensics, control_line))
 }
 
-/// A CSV text: `header`, then one line per row.
 fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {
     let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     (n > 0).then(|| sum / n as f64)

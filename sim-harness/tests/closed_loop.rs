@@ -143,3 +143,49 @@ fn a_collision_ends_a_reference_episode_and_a_learners_episode() {
     }
     assert!(crashed >= 2, "full throttle crashed only {crashed} of 6 reference episodes: the test shows nothing");
 }
+
+/// Full braking for every vehicle: the shield passes it (braking is always safe), so everybody parks.
+struct FullBrake;
+
+impl<const N: usize, const E: usize> rsu_runtime::model::Policy<N, E> for FullBrake {
+    type Error = core::convert::Infallible;
+    fn infer(&mut self, _: &rsu_runtime::graph::Graph<N, E>, out: &mut [f32; N]) -> Result<(), Self::Error> {
+        *out = [-5.0; N];
+        Ok(())
+    }
+    fn bounds(&self) -> (f32, f32) {
+        (-5.0, 5.0)
+    }
+}
+
+#[test]
+fn a_run_in_which_no_trip_finishes_is_reported_as_stalled_with_every_vehicle_in_it() {
+    use sim_harness::closed_loop::STALL_AFTER_S;
+    let config = |name: &str| LoopConfig {
+        spec: ScenarioSpec::paper().with_duration_s(200.0),
+        seed: 2,
+        omega: 0.5,
+        shield: true,
+        work_dir: work_dir(name),
+        gui: false,
+    };
+    let parked = config("stall");
+    let result = run(&parked, FullBrake).expect("closed loop runs");
+    assert!(result.trips.is_empty(), "{} trips finished at full braking", result.trips.len());
+    let stalled_at = result.stalled_at_s.expect("a run where nobody arrives is a stall");
+    assert!((STALL_AFTER_S..STALL_AFTER_S + 30.0).contains(&stalled_at), "stalled at {stalled_at} s");
+    // Every vehicle in the network is in the forensics, standing, with the advice it got at that time.
+    let vehicles = result.step_records.iter().find(|s| s.time_s >= stalled_at - 0.05).unwrap().vehicles;
+    assert!(vehicles >= 5, "only {vehicles} vehicles in the network");
+    assert_eq!(result.stall_forensics.len(), vehicles);
+    assert!(result.stall_forensics.iter().all(|c| c.speed_mps < 0.1 && (c.time_s - stalled_at).abs() < 0.25));
+    // The same demand under the shipped policy flows: no stall.
+    let flowing = config("no-stall");
+    let result = run(&flowing, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
+    assert!(!result.trips.is_empty());
+    assert_eq!(result.stalled_at_s, None);
+    assert!(result.stall_forensics.is_empty());
+    for c in [parked, flowing] {
+        let _ = std::fs::remove_dir_all(c.work_dir);
+    }
+}
