@@ -19,8 +19,9 @@ HARNESS = Path(__file__).resolve().parents[2] / "target" / "debug" / "sim-harnes
 pytestmark = pytest.mark.skipif(not HARNESS.is_file(),
                                 reason=f"{HARNESS} not built (cargo test builds it before pytest runs)")
 
-# Reference scenario with 10 s episodes (99 transitions each), so that a few hundred steps span several
-# episodes: evaluations fall at steps 0, 198 and 396, and a 150-step run stops at the end of episode 2.
+# Reference scenario with 10 s episodes (99 transitions each, fewer where a crash ends one), so that a few
+# hundred steps span several episodes: evaluations fall at step 0 and at the first episode end past 150 and
+# past 300, where a run of 150 or 300 steps stops.
 COMMON = ["--scenario", "reference", "--seed", "3", "--harness", str(HARNESS), "--start-steps", "100",
           "--batch-size", "32", "--eval-every", "150", "--eval-omegas", "3", "--eval-episodes", "1",
           "--eval-jobs", "2", "--episode-duration", "10"]
@@ -36,6 +37,15 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(file))
 
 
+def episode_ends(run_dir: Path) -> list[int]:
+    """The step at which each episode of a run ended."""
+    return np.cumsum([int(e["steps"]) for e in read_csv(run_dir / "episodes.csv")]).tolist()
+
+
+def first_end_past(ends: list[int], step: int) -> int:
+    return next(end for end in ends if end >= step)
+
+
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     threads = torch.get_num_threads()  # train() sets one thread; give the rest of the session its own
@@ -46,25 +56,33 @@ def straight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 
 def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, tmp_path: Path) -> None:
+    ends = episode_ends(straight)
+    final = ends[-1]
     rows = read_csv(straight / "training.csv")
-    assert [int(r["step"]) for r in rows] == [0, 198, 396]  # step 0, then the first episode end after 150, 300
+    # Step 0, then the first episode end past 150 and past 300; the run stops at the latter.
+    assert [int(r["step"]) for r in rows] == [0, first_end_past(ends, 150), first_end_past(ends, 300)]
+    assert final == first_end_past(ends, 300)
     assert set(train.TRAINING_COLUMNS) <= set(rows[0])
     for row in rows:
         assert float(row["hypervolume"]) >= 0 and int(row["front_size"]) >= 1 and int(row["collisions"]) >= 0
     assert rows[0]["critic_loss"] == "nan" and float(rows[2]["critic_loss"]) > 0  # updates after step 100
-    assert int(rows[2]["updates"]) == 396 - 100
+    assert int(rows[2]["updates"]) == final - 100
     assert sum(int(r["best"]) for r in rows) >= 1 and rows[0]["best"] == "1"
 
     episodes = read_csv(straight / "episodes.csv")
-    assert [int(e["steps"]) for e in episodes] == [99] * 4
-    assert len({e["seed"] for e in episodes}) == 4 and len({e["omega"] for e in episodes}) == 4
-    assert [int(e["seed"]) for e in episodes] == [train.episode_seed(3, i) for i in range(4)]
+    # An episode runs its 99 transitions unless a crash ends it, and then it is terminal.
+    for e in episodes:
+        crashed = int(e["collisions"]) >= 1 and e["terminated"] == "1"
+        assert int(e["steps"]) == 99 or (int(e["steps"]) < 99 and crashed), e
+    k = len(episodes)
+    assert len({e["seed"] for e in episodes}) == k and len({e["omega"] for e in episodes}) == k
+    assert [int(e["seed"]) for e in episodes] == [train.episode_seed(3, i) for i in range(k)]
 
     state = torch.load(straight / "checkpoint" / "state.pt", weights_only=True)
-    assert state["run"]["step"] == 396 and state["replay"] == "replay-00000396.npz"
-    assert [p.name for p in (straight / "checkpoint").glob("replay-*.npz")] == ["replay-00000396.npz"]
-    # Every transition had vehicles on this scenario (4 vehicles, 10 s): all 396 are in the buffer.
-    assert state["replay_added"] == 396
+    assert state["run"]["step"] == final and state["replay"] == f"replay-{final:08d}.npz"
+    assert [p.name for p in (straight / "checkpoint").glob("replay-*.npz")] == [f"replay-{final:08d}.npz"]
+    # Every transition had vehicles on this scenario (4 vehicles, 10 s): all of them are in the buffer.
+    assert state["replay_added"] == final
 
     # best.onnx runs in onnxruntime and equals the best actor's torch output; best_actor.pt re-exports.
     session = ort.InferenceSession(str(straight / "best.onnx"), providers=["CPUExecutionProvider"])
@@ -79,10 +97,11 @@ def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, t
 
 
 def test_resumed_run_equals_an_uninterrupted_one(straight: Path, tmp_path: Path) -> None:
+    ends = episode_ends(straight)
     first = run(tmp_path, 150)
-    assert first.step == 198  # stopped at the end of the episode in which it reached 150
+    assert first.step == first_end_past(ends, 150)  # stopped at the end of the episode in which it reached 150
     resumed = run(tmp_path, 300, "--resume")
-    assert resumed.step == 396
+    assert resumed.step == ends[-1]
     straight_actor = torch.load(straight / "actor.pt", weights_only=True)
     resumed_actor = torch.load(tmp_path / "actor.pt", weights_only=True)
     assert straight_actor.keys() == resumed_actor.keys()
