@@ -6,8 +6,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 # The disk is shared with other machines and its free space varies (seen: 287 MB to 80 GB); a clean run
-# of this script writes about 11 GB (venv 6 GB, Rust targets). Say what there is, so a "no space left"
-# failure explains itself; CI builds each crate once, so it skips incremental state (~1.5 GB).
+# of this script writes about 12 GB (venv 6 GB, target/debug 3.5 GB, the ARM, firmware and fuzz builds).
+# Say what there is, so a "no space left" failure explains itself; CI builds each crate once, so it skips
+# incremental state.
 echo "== disk: $(df -h --output=avail . | tail -1 | tr -d ' ') free in $(df --output=target . | tail -1)"
 if [ "${CI:-}" = true ]; then export CARGO_INCREMENTAL=0; fi
 scripts/setup.sh
