@@ -154,6 +154,13 @@ pub struct RsuStats {
     pub advised: u64,
     /// Of `advised`: a safe alternative the shield chose because the policy's proposal failed it.
     pub substituted: u64,
+    /// Of `advised`: options safe for the shield's grace time but not its whole horizon, none being (the
+    /// conflict is left to the coming ticks).
+    pub deferred: u64,
+    /// Of `advised`: vehicles inside the junction with no option safe for the grace time, given the one that
+    /// stays safe longest instead of local planning there. Nonzero means the shield met a scene it could not
+    /// keep safe.
+    pub held_in_junction: u64,
     /// Local-planning advisories sent.
     pub local_planning: u64,
 }
@@ -610,6 +617,8 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize, S: Sta
         if self.config.shield {
             self.shield.check(self.map, &self.graph, &proposed, &mut verdicts);
             self.stats.substituted += self.shield.substituted() as u64;
+            self.stats.deferred += self.shield.deferred() as u64;
+            self.stats.held_in_junction += self.shield.held_in_junction() as u64;
         } else {
             self.shield.clamp_only(&self.graph, &proposed, &mut verdicts);
         }

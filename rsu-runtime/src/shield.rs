@@ -11,18 +11,40 @@
 //!
 //! The shield corrects rather than only vetoes. Vehicles are decided one at a time, the one furthest along
 //! its path first (inside the junction before those still approaching it): each gets the policy's proposal
-//! if that is safe, else the safe alternative closest to it (hold speed, brake at `fallback_decel / 2`, brake
-//! at `fallback_decel`, full throttle). "Safe" is judged against the vehicles already decided (their chosen
-//! trajectories) and against the undecided ones *braking* at `fallback_decel`, which keeps braking open to
-//! every later vehicle. Handing a vehicle to local planning is the last resort, because a vehicle that
-//! entered the junction under the RSU's advice is not protected by the right-of-way rules its own planner
-//! follows (measured in SUMO: two vehicles handed back inside the junction collided).
+//! if that is safe, else the safe alternative closest to it (its reserve, hold speed, brake at
+//! `fallback_decel / 2`, brake at `fallback_decel`, full throttle). "Safe" is judged against the vehicles
+//! already decided (their chosen trajectories) and against the undecided ones following their *reserve*.
 //!
-//! A vehicle that plans locally (invalid output, or no safe option) has unknown future motion, bounded by
-//! braking at `fallback_decel` and accelerating at `fallback_accel` up to the speed limit; a last check of
-//! every pair against those bounds sends both vehicles of a failing pair to local planning, repeated until no
-//! further vehicle fails (at most `N` rounds). NaN or infinite proposals never pass. Nothing allocates; the
-//! trajectories live in the shield (`3 × N × (steps + 1)` floats).
+//! **Recursive feasibility.** A vehicle's reserve is the continuation of what it was advised at the previous
+//! check (the shield remembers each advised vehicle), or braking at `fallback_decel` for a vehicle it has not
+//! advised before. The previous check left every advised pair safe, so if the vehicles did what they were
+//! told, every vehicle's reserve is still safe with every other reserve, and each vehicle always has an
+//! option: the plan of one check stays feasible at the next. (A shield that assumed every undecided vehicle
+//! could still brake hard lost that: measured in SUMO at 2400 veh/h, a vehicle told to brake gently into the
+//! junction could no longer stop for a crossing one a few ticks later, both were handed to their planners
+//! inside the junction, and they collided.)
+//!
+//! **Keep clear.** Of the safe options, those that do not bring the vehicle to rest with its body in a
+//! conflict zone it has not yet reached come first: a vehicle standing in another movement's zone blocks
+//! it for as long as it stands, and four of them inside the junction were measured to block each other for
+//! good.
+//!
+//! **No safe option.** The continuation is only as exact as the vehicles' obedience and the horizon's end (a
+//! follower's plan checked over 3 s is not checked at 3.1 s; the headway check also asks that the follower
+//! could still stop behind its leader when the horizon ends). With no option safe over the whole horizon,
+//! the one that stays safe longest is advised if it stays safe for `GRACE_STEPS` (1.5 s; the conflict is
+//! re-planned at the coming checks, counted as deferred). Handing a vehicle to local planning is the last
+//! resort, and never happens inside the junction: a vehicle that entered under the RSU's advice is not
+//! protected by the right-of-way rules its own planner follows (measured in SUMO: two vehicles handed back
+//! inside the junction collided); there it gets the option that stays safe longest whatever it is (counted as
+//! held, which should never happen).
+//!
+//! A vehicle that plans locally (invalid output, or no option safe for the grace time before the junction)
+//! has unknown future motion, bounded by braking at `fallback_decel` and accelerating at `fallback_accel` up
+//! to the speed limit; a last check of every pair against those bounds sends the vehicles of a pair in
+//! conflict within the grace time that are still outside the junction to local planning, repeated until no
+//! further vehicle fails (at most `N` rounds). NaN or infinite proposals never pass. Nothing allocates; the trajectories live in the shield
+//! (`3 × N × (steps + 1)` floats) and so does the memory of the last advice (`N` entries).
 
 use crate::graph::{DIVERGE_M, Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
 use crate::map::{ConflictKind, ConflictPoint, IntersectionMap};
@@ -32,8 +54,14 @@ use crate::message::LocalPlanningReason;
 pub const HORIZON_STEPS: usize = 30;
 /// Crossing angles below this are treated as this, radians (15°).
 pub const MIN_CROSSING_ANGLE_RAD: f32 = 0.2618;
-/// Safe alternatives tried after a failing proposal.
-const ALTERNATIVES: usize = 4;
+/// Safe alternatives tried after a failing proposal (the reserve and four fixed ones).
+const ALTERNATIVES: usize = 5;
+/// A conflict predicted this many steps ahead or later (1.5 s) leaves time to re-plan: the option that keeps
+/// it furthest away is advised rather than handing the vehicle to local planning.
+const GRACE_STEPS: usize = 15;
+/// How far a remembered vehicle may be from where its advice would have taken it, m, for the advice to be
+/// continued (further, the report is of another vehicle under a reused id, or of one that did not follow).
+const CONTINUATION_TOLERANCE_M: f32 = 2.0;
 
 /// Shield parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -98,23 +126,42 @@ type Trajectory = [f32; HORIZON_STEPS + 1];
 /// What the shield assumes of a vehicle's motion: `(slowest, fastest)` trajectories, equal when known.
 type Motion<'a> = (&'a Trajectory, &'a Trajectory);
 
-/// The shield, with its prediction scratch for `N` vehicles.
+/// What the shield advised one vehicle at its last check.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Advice {
+    id: u32,
+    path: u8,
+    accel_mps2: f32,
+    /// Where the advice takes the front one step later, m.
+    next_s_m: f32,
+}
+
+/// The shield, with its prediction scratch and its memory of the last advice for `N` vehicles.
 pub struct Shield<const N: usize> {
     config: ShieldConfig,
-    /// The advised trajectory of each decided vehicle (scratch for candidates before that).
+    /// The advised trajectory of each decided vehicle; before that, its reserve.
     chosen: [Trajectory; N],
-    /// Braking at `fallback_decel`: an undecided vehicle's guaranteed option, a local planner's slowest.
+    /// Braking at `fallback_decel`: a new vehicle's reserve, a local planner's slowest.
     brake: [Trajectory; N],
     /// Accelerating at `fallback_accel`: a local planner's fastest.
     surge: [Trajectory; N],
-    /// Alternatives the last check advised instead of a failing proposal.
+    /// The acceleration of each slot's reserve.
+    reserve: [f32; N],
+    /// The advice of the last check, `remembered` entries.
+    last: [Advice; N],
+    remembered: usize,
+    /// Alternatives the last check advised instead of a failing proposal (not counting `held`).
     substituted: usize,
+    /// Vehicles inside the junction the last check found no option for that stays safe `GRACE_STEPS`.
+    held: usize,
+    /// Vehicles the last check advised an option that stays safe `GRACE_STEPS` but not the whole horizon.
+    deferred: usize,
 }
 
 /// How far the shield has got with one slot.
 #[derive(Clone, Copy, PartialEq)]
 enum Stage {
-    /// Not decided yet: assumed to brake.
+    /// Not decided yet: assumed to follow its reserve.
     Undecided,
     /// Advised `chosen`.
     Advised,
@@ -130,7 +177,12 @@ impl<const N: usize> Shield<N> {
             chosen: [[0.0; HORIZON_STEPS + 1]; N],
             brake: [[0.0; HORIZON_STEPS + 1]; N],
             surge: [[0.0; HORIZON_STEPS + 1]; N],
+            reserve: [0.0; N],
+            last: [Advice { id: 0, path: 0, accel_mps2: 0.0, next_s_m: 0.0 }; N],
+            remembered: 0,
             substituted: 0,
+            held: 0,
+            deferred: 0,
         }
     }
 
@@ -142,6 +194,47 @@ impl<const N: usize> Shield<N> {
     /// How many vehicles the last [`Shield::check`] advised a safe alternative instead of the proposal.
     pub fn substituted(&self) -> usize {
         self.substituted
+    }
+
+    /// How many vehicles inside the junction the last [`Shield::check`] found no option for that stays safe
+    /// for `GRACE_STEPS` and advised the one that stays safe longest (rather than handing them to local
+    /// planning there).
+    pub fn held_in_junction(&self) -> usize {
+        self.held
+    }
+
+    /// How many vehicles the last [`Shield::check`] advised an option that is safe for `GRACE_STEPS` but not
+    /// over the whole horizon, there being none that is (the conflict is left to the coming checks).
+    pub fn deferred(&self) -> usize {
+        self.deferred
+    }
+
+    /// Forgets the advice of earlier checks, as for a new scene: every vehicle's reserve is braking again.
+    pub fn forget(&mut self) {
+        self.remembered = 0;
+    }
+
+    /// The acceleration the last check advised `vehicle`, if it may be continued from where it is now.
+    fn remembered_advice(&self, vehicle: &Vehicle) -> Option<f32> {
+        self.last[..self.remembered]
+            .iter()
+            .find(|a| a.id == vehicle.id)
+            .filter(|a| a.path == vehicle.path && (a.next_s_m - vehicle.s_m).abs() <= CONTINUATION_TOLERANCE_M)
+            .map(|a| a.accel_mps2)
+    }
+
+    /// Whether `trajectory` brings the vehicle to rest with its body in the zone of a conflict point on its
+    /// path that its front has not reached yet.
+    fn stops_in_a_zone(&self, map: &IntersectionMap, vehicle: &Vehicle, trajectory: &Trajectory) -> bool {
+        let (end, before) = (trajectory[HORIZON_STEPS], trajectory[HORIZON_STEPS - 1]);
+        if end > before {
+            return false; // still moving at the end of the horizon
+        }
+        (0..map.path_count() as u8).filter_map(|other| map.conflict_point(vehicle.path, other)).any(|point| {
+            let s = if point.path_a == vehicle.path { point.s_a_m } else { point.s_b_m };
+            let radius = self.zone_radius_m(point);
+            vehicle.s_m < s - radius && end > s - radius && end - VEHICLE_LENGTH_M < s + radius
+        })
     }
 
     fn roll(&self, v: &Vehicle, accel: f32, out: &mut Trajectory) {
@@ -190,20 +283,33 @@ impl<const N: usize> Shield<N> {
         let nodes = graph.nodes();
         self.clamp_only(graph, proposed, verdicts);
         self.substituted = 0;
+        self.held = 0;
+        self.deferred = 0;
         let mut stage = [Stage::Local; N];
         let mut order = [0u8; N];
         let mut progress = [0.0f32; N];
+        let mut inside = [false; N];
+        let mut deferred = [false; N];
         for (slot, node) in nodes.iter().enumerate() {
+            let vehicle = &node.vehicle;
             let mut trajectory = [0.0; HORIZON_STEPS + 1];
-            self.roll(&node.vehicle, -self.config.fallback_decel_mps2, &mut trajectory);
+            self.roll(vehicle, -self.config.fallback_decel_mps2, &mut trajectory);
             self.brake[slot] = trajectory;
-            self.roll(&node.vehicle, self.config.fallback_accel_mps2, &mut trajectory);
+            self.roll(vehicle, self.config.fallback_accel_mps2, &mut trajectory);
             self.surge[slot] = trajectory;
+            self.reserve[slot] = match self.remembered_advice(vehicle) {
+                Some(accel) => self.clamp(accel, vehicle.speed_mps),
+                None => self.clamp(-self.config.fallback_decel_mps2, vehicle.speed_mps),
+            };
+            self.roll(vehicle, self.reserve[slot], &mut trajectory);
+            self.chosen[slot] = trajectory;
             if matches!(verdicts[slot], Verdict::Advise(_)) {
                 stage[slot] = Stage::Undecided;
             }
-            let entry = map.path(node.vehicle.path).map_or(0.0, |p| p.entry_m);
-            progress[slot] = node.vehicle.s_m - entry;
+            let (entry, exit) = map.path(vehicle.path).map_or((0.0, 0.0), |p| (p.entry_m, p.exit_m));
+            progress[slot] = vehicle.s_m - entry;
+            // Until its rear is out on the exit lane.
+            inside[slot] = progress[slot] >= 0.0 && vehicle.s_m - VEHICLE_LENGTH_M < exit;
             // Insertion sort by progress, furthest first (N is small; no allocation).
             let mut k = slot;
             while k > 0 && progress[order[k - 1] as usize] < progress[slot] {
@@ -217,38 +323,84 @@ impl<const N: usize> Shield<N> {
             let Verdict::Advise(proposal) = verdicts[slot] else { continue };
             let vehicle = &nodes[slot].vehicle;
             let mut candidates = [proposal; ALTERNATIVES + 1];
-            let alternatives =
-                [0.0, -0.5 * self.config.fallback_decel_mps2, -self.config.fallback_decel_mps2, self.config.a_max_mps2];
+            let alternatives = [
+                self.reserve[slot],
+                0.0,
+                -0.5 * self.config.fallback_decel_mps2,
+                -self.config.fallback_decel_mps2,
+                self.config.a_max_mps2,
+            ];
             for (c, &a) in candidates[1..].iter_mut().zip(alternatives.iter()) {
                 *c = self.clamp(a, vehicle.speed_mps);
             }
             // The alternatives closest to what the policy wanted first; of two as close, the lower acceleration.
             candidates[1..]
                 .sort_unstable_by(|a, b| (a - proposal).abs().total_cmp(&(b - proposal).abs()).then(a.total_cmp(b)));
-            let mut verdict = Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected);
+            // First a safe option that keeps clear of the zones ahead, then any safe option, then the one that
+            // stays safe the longest.
+            let mut choice = None;
+            let mut fallback = None;
+            let mut longest: Option<(usize, usize, f32, Trajectory)> = None;
             for (k, &accel) in candidates.iter().enumerate() {
                 let mut trajectory = [0.0; HORIZON_STEPS + 1];
                 self.roll(vehicle, accel, &mut trajectory);
-                if self.compatible(map, graph, slot, &trajectory, &stage) {
-                    self.chosen[slot] = trajectory;
-                    verdict = Verdict::Advise(accel);
-                    self.substituted += usize::from(k > 0);
-                    break;
+                match self.first_violation(map, graph, slot, &trajectory, &stage) {
+                    None if !self.stops_in_a_zone(map, vehicle, &trajectory) => {
+                        choice = Some((k, accel, trajectory));
+                        break;
+                    }
+                    None => fallback = fallback.or(Some((k, accel, trajectory))),
+                    Some(step) if longest.is_none_or(|(best, ..)| step > best) => {
+                        longest = Some((step, k, accel, trajectory));
+                    }
+                    Some(_) => {}
                 }
             }
+            // A conflict that far ahead is re-planned at the coming checks; one closer, inside the junction,
+            // is still better met with the RSU's advice than with a planner that does not know of it.
+            let safe = choice.or(fallback);
+            let longest = longest.filter(|&(step, ..)| safe.is_none() && (step >= GRACE_STEPS || inside[slot]));
+            self.held += usize::from(longest.is_some_and(|(step, ..)| step < GRACE_STEPS));
+            deferred[slot] = longest.is_some_and(|(step, ..)| step >= GRACE_STEPS);
+            let verdict = match safe.or(longest.map(|(_, k, a, t)| (k, a, t))) {
+                Some((k, accel, trajectory)) => {
+                    self.chosen[slot] = trajectory;
+                    self.substituted += usize::from(k > 0);
+                    Verdict::Advise(accel)
+                }
+                None => Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected),
+            };
             stage[slot] = if matches!(verdict, Verdict::Advise(_)) { Stage::Advised } else { Stage::Local };
             verdicts[slot] = verdict;
         }
-        self.settle(map, graph, &mut stage, verdicts);
+        self.settle(map, graph, &inside, &mut stage, &mut deferred, verdicts);
+        self.deferred = deferred.iter().zip(stage.iter()).filter(|&(&d, &s)| d && s == Stage::Advised).count();
+        self.remember(graph, verdicts);
     }
 
-    /// The final check of every pair with what is now decided: both vehicles of a failing pair plan locally.
-    /// Each round can only move vehicles from advised to local, so N + 1 rounds reach the fixed point.
+    /// Keeps this check's advice for the next one.
+    fn remember<const E: usize>(&mut self, graph: &Graph<N, E>, verdicts: &[Verdict; N]) {
+        self.remembered = 0;
+        for (slot, node) in graph.nodes().iter().enumerate() {
+            if let Verdict::Advise(accel_mps2) = verdicts[slot] {
+                let vehicle = &node.vehicle;
+                self.last[self.remembered] =
+                    Advice { id: vehicle.id, path: vehicle.path, accel_mps2, next_s_m: self.chosen[slot][1] };
+                self.remembered += 1;
+            }
+        }
+    }
+
+    /// The final check of every pair with what is now decided: the vehicles of a failing pair that are still
+    /// outside the junction plan locally (those inside keep their advice, the better of two evils). Each round
+    /// can only move vehicles from advised to local, so N + 1 rounds reach the fixed point.
     fn settle<const E: usize>(
         &self,
         map: &IntersectionMap,
         graph: &Graph<N, E>,
+        inside: &[bool; N],
         stage: &mut [Stage; N],
+        deferred: &mut [bool; N],
         verdicts: &mut [Verdict; N],
     ) {
         for _ in 0..=graph.nodes().len() {
@@ -262,27 +414,26 @@ impl<const N: usize> Shield<N> {
                 if stage[src] != Stage::Advised && stage[dst] != Stage::Advised {
                     continue;
                 }
-                let safe = match e.relation.kind() {
-                    RelationKind::Crossing => self.crossing_safe(
+                let violation = match e.relation.kind() {
+                    RelationKind::Crossing => self.crossing_violation(
                         map,
                         graph,
                         (src, self.motion(src, stage[src])),
                         (dst, self.motion(dst, stage[dst])),
                     ),
-                    RelationKind::SameLane => {
-                        stage[dst] != Stage::Advised
-                            || self.headway_safe(
-                                map,
-                                graph,
-                                (src, self.motion(src, stage[src])),
-                                dst,
-                                &self.chosen[dst],
-                            )
+                    RelationKind::SameLane if stage[dst] == Stage::Advised => {
+                        self.headway_violation(map, graph, (src, self.motion(src, stage[src])), dst, &self.chosen[dst])
                     }
+                    RelationKind::SameLane => None,
                 };
-                if !safe {
+                // As when deciding: a conflict far enough ahead is left to the coming checks.
+                if violation.is_some() {
+                    deferred[src] = true;
+                    deferred[dst] = true;
+                }
+                if violation.is_some_and(|step| step < GRACE_STEPS) {
                     for s in [src, dst] {
-                        if stage[s] == Stage::Advised {
+                        if stage[s] == Stage::Advised && !inside[s] {
                             stage[s] = Stage::Local;
                             verdicts[s] = Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected);
                             changed = true;
@@ -300,39 +451,44 @@ impl<const N: usize> Shield<N> {
     fn motion(&self, slot: usize, stage: Stage) -> Motion<'_> {
         match stage {
             Stage::Advised => (&self.chosen[slot], &self.chosen[slot]),
-            Stage::Undecided => (&self.brake[slot], &self.brake[slot]),
+            Stage::Undecided => (&self.chosen[slot], &self.chosen[slot]),
             Stage::Local => (&self.brake[slot], &self.surge[slot]),
         }
     }
 
-    /// Whether `slot` following `trajectory` is safe with every neighbour as it stands.
-    fn compatible<const E: usize>(
+    /// The first step at which `slot` following `trajectory` would be unsafe with a neighbour as it stands
+    /// (`None`: safe with all of them; `HORIZON_STEPS + 1`: only past the horizon).
+    fn first_violation<const E: usize>(
         &self,
         map: &IntersectionMap,
         graph: &Graph<N, E>,
         slot: usize,
         trajectory: &Trajectory,
         stage: &[Stage; N],
-    ) -> bool {
+    ) -> Option<usize> {
         let own: Motion<'_> = (trajectory, trajectory);
-        graph.edges().iter().all(|e| {
-            let (src, dst) = (e.source as usize, e.target as usize);
-            match e.relation.kind() {
-                // Both directions are in the graph: the one into this slot suffices.
-                RelationKind::Crossing if dst == slot => {
-                    self.crossing_safe(map, graph, (slot, own), (src, self.motion(src, stage[src])))
+        graph
+            .edges()
+            .iter()
+            .filter_map(|e| {
+                let (src, dst) = (e.source as usize, e.target as usize);
+                match e.relation.kind() {
+                    // Both directions are in the graph: the one into this slot suffices.
+                    RelationKind::Crossing if dst == slot => {
+                        self.crossing_violation(map, graph, (slot, own), (src, self.motion(src, stage[src])))
+                    }
+                    RelationKind::SameLane if dst == slot => {
+                        self.headway_violation(map, graph, (src, self.motion(src, stage[src])), slot, trajectory)
+                    }
+                    // A follower that plans locally keeps its own gap (the vehicle's planner follows its leader).
+                    RelationKind::SameLane if src == slot && stage[dst] != Stage::Local => {
+                        let (follower, _) = self.motion(dst, stage[dst]);
+                        self.headway_violation(map, graph, (slot, own), dst, follower)
+                    }
+                    _ => None,
                 }
-                RelationKind::SameLane if dst == slot => {
-                    self.headway_safe(map, graph, (src, self.motion(src, stage[src])), slot, trajectory)
-                }
-                // A follower that plans locally keeps its own gap (the vehicle's planner follows its leader).
-                RelationKind::SameLane if src == slot && stage[dst] != Stage::Local => {
-                    let (follower, _) = self.motion(dst, stage[dst]);
-                    self.headway_safe(map, graph, (slot, own), dst, follower)
-                }
-                _ => true,
-            }
-        })
+            })
+            .min()
     }
 
     /// Half-extent of the zone around a conflict point along either path, m.
@@ -358,36 +514,39 @@ impl<const N: usize> Shield<N> {
         (first <= last).then_some((first, last))
     }
 
-    fn crossing_safe<const E: usize>(
+    /// The step from which two vehicles' occupancy of their conflict zone comes within `time_margin` of
+    /// each other, if it does.
+    fn crossing_violation<const E: usize>(
         &self,
         map: &IntersectionMap,
         graph: &Graph<N, E>,
         (a, motion_a): (usize, Motion<'_>),
         (b, motion_b): (usize, Motion<'_>),
-    ) -> bool {
+    ) -> Option<usize> {
         let (va, vb) = (&graph.nodes()[a].vehicle, &graph.nodes()[b].vehicle);
-        let Some(point) = map.conflict_point(va.path, vb.path) else { return true };
+        let point = map.conflict_point(va.path, vb.path)?;
         let (sa, sb) = if point.path_a == va.path { (point.s_a_m, point.s_b_m) } else { (point.s_b_m, point.s_a_m) };
         let radius = self.zone_radius_m(point);
-        let (Some(ia), Some(ib)) = (self.occupancy(motion_a, sa, radius), self.occupancy(motion_b, sb, radius)) else {
-            return true;
-        };
+        let ia = self.occupancy(motion_a, sa, radius)?;
+        let ib = self.occupancy(motion_b, sb, radius)?;
         let margin = libm::ceilf(self.config.time_margin_s / self.config.dt_s) as usize;
-        // Disjoint with the margin on either side.
-        ia.1 + margin < ib.0 || ib.1 + margin < ia.0
+        // Disjoint with the margin on either side is safe; else the later arrival is where it goes wrong.
+        let disjoint = ia.1 + margin < ib.0 || ib.1 + margin < ia.0;
+        (!disjoint).then(|| ia.0.max(ib.0).saturating_sub(margin))
     }
 
-    /// Whether `follower` on `follower_t` keeps `min_gap` behind `leader` (slowest case of its motion).
-    fn headway_safe<const E: usize>(
+    /// The first step at which `follower` on `follower_t` comes closer than `min_gap` to `leader` (slowest case
+    /// of its motion), if any (`HORIZON_STEPS + 1`: it could no longer stop behind it after the horizon).
+    fn headway_violation<const E: usize>(
         &self,
         map: &IntersectionMap,
         graph: &Graph<N, E>,
         (leader, (leader_t, _)): (usize, Motion<'_>),
         follower: usize,
         follower_t: &Trajectory,
-    ) -> bool {
+    ) -> Option<usize> {
         let (vl, vf) = (&graph.nodes()[leader].vehicle, &graph.nodes()[follower].vehicle);
-        let (Some(pl), Some(pf)) = (map.path(vl.path), map.path(vf.path)) else { return true };
+        let (pl, pf) = (map.path(vl.path)?, map.path(vf.path)?);
         // Lane coordinates: path positions for the same path or approach, exit-lane positions after a merge.
         let (offset_l, offset_f, approach_only) = if vl.path == vf.path {
             (0.0, 0.0, false)
@@ -396,16 +555,25 @@ impl<const N: usize> Shield<N> {
         } else {
             (pl.exit_m, pf.exit_m, false)
         };
-        for (&sl, &sf) in leader_t.iter().zip(follower_t.iter()) {
+        // From the first step on: no advice changes the present.
+        for (step, (&sl, &sf)) in leader_t.iter().zip(follower_t.iter()).enumerate().skip(1) {
             if approach_only && sl - VEHICLE_LENGTH_M >= pl.entry_m + DIVERGE_M {
-                break; // the leader has turned off the shared approach lane
+                return None; // the leader has turned off the shared approach lane
             }
             let gap = (sl - offset_l - VEHICLE_LENGTH_M) - (sf - offset_f);
             if gap < self.config.min_gap_m {
-                return false;
+                return Some(step);
             }
         }
-        true
+        // Past the horizon: the follower must still be able to stop behind the leader should both brake at
+        // `fallback_decel` from where the horizon ends. Without it, a plan kept the gap for 3 s but not for
+        // 3.1, and the next check found the continuation unsafe with nothing left to do about it.
+        let end_speed = |t: &Trajectory| (t[HORIZON_STEPS] - t[HORIZON_STEPS - 1]) / self.config.dt_s;
+        let stopping = |v: f32| v * v / (2.0 * self.config.fallback_decel_mps2);
+        let (sl, sf) = (leader_t[HORIZON_STEPS], follower_t[HORIZON_STEPS]);
+        let gap = (sl - offset_l - VEHICLE_LENGTH_M) - (sf - offset_f);
+        let stoppable = gap + stopping(end_speed(leader_t)) - stopping(end_speed(follower_t)) >= self.config.min_gap_m;
+        (!stoppable).then_some(HORIZON_STEPS + 1)
     }
 }
 
@@ -428,6 +596,15 @@ mod tests {
             accel_mps2: 0.0,
             powertrain: Powertrain::Petrol,
         }
+    }
+
+    /// Vehicles 1, 2, … from `(path, fraction of the path's length, speed)`.
+    fn scene_vehicles(map: &IntersectionMap, specs: &[(u8, f32, f32)]) -> heapless::Vec<Vehicle, 8> {
+        specs
+            .iter()
+            .enumerate()
+            .map(|(i, &(path, at, speed))| vehicle(i as u32 + 1, path, at * map.path(path).unwrap().length_m, speed))
+            .collect()
     }
 
     fn shield() -> Shield<8> {
@@ -604,14 +781,7 @@ mod tests {
         let mut runner = TestRunner::new(Config { cases: 400, ..Config::default() });
         runner
             .run(&scene, |(specs, accels)| {
-                let vs: heapless::Vec<Vehicle, 8> = specs
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &(path, at, speed))| {
-                        let length = map.path(path).unwrap().length_m;
-                        vehicle(i as u32 + 1, path, at * length, speed)
-                    })
-                    .collect();
+                let vs = scene_vehicles(&map, &specs);
                 let mut g = G::new();
                 if g.build(&map, &vs, 0.5).is_err() {
                     return Ok(()); // vehicles on top of each other: not a scene
@@ -621,6 +791,9 @@ mod tests {
                 let mut sh = shield();
                 let mut first = [Verdict::Advise(0.0); 8];
                 sh.check(&map, &g, &proposed, &mut first);
+                if sh.held_in_junction() + sh.deferred() > 0 {
+                    return Ok(()); // no safe option for some vehicle: nothing to be idempotent about
+                }
                 let again: [f32; 8] = core::array::from_fn(|i| match first[i] {
                     Verdict::Advise(a) => a,
                     Verdict::LocalPlanning(_) => f32::NAN,
@@ -670,5 +843,120 @@ mod tests {
         shield().check(&map, &g, &proposed, &mut verdicts);
         assert_eq!(verdicts[0], Verdict::Advise(2.0));
         assert!(matches!(verdicts[1], Verdict::Advise(a) if a < 0.0), "{:?}", verdicts[1]);
+    }
+
+    /// Recursive feasibility: vehicles that follow the shield's advice exactly, whatever the policy proposes,
+    /// never collide, and a vehicle the shield advised is never handed to local planning later, nor left
+    /// without a safe option, on random busy scenes of the paper map run for 8 s.
+    #[test]
+    fn followed_advice_stays_feasible() {
+        use proptest::prelude::*;
+        use proptest::test_runner::{Config, TestRunner};
+        let map = IntersectionMap::paper();
+        let paths = map.path_count() as u8;
+        let vehicle_strategy = (0..paths, 0.0f32..0.5, 0.0f32..14.0);
+        let scene =
+            (proptest::collection::vec(vehicle_strategy, 2..=8), proptest::collection::vec(-8.0f32..8.0, 80 * 8));
+        let mut runner = TestRunner::new(Config { cases: 300, ..Config::default() });
+        let ran = core::cell::Cell::new(0);
+        runner
+            .run(&scene, |(specs, accels)| {
+                let mut vs = scene_vehicles(&map, &specs);
+                let mut sh = shield();
+                for tick in 0..80 {
+                    let mut g = G::new();
+                    if g.build(&map, &vs, 0.5).is_err() {
+                        prop_assert!(tick > 0, "vehicles on top of each other");
+                        return Ok(()); // not a scene
+                    }
+                    let mut proposed = [0.0; 8];
+                    proposed.copy_from_slice(&accels[tick * 8..tick * 8 + 8]);
+                    let mut verdicts = [Verdict::Advise(0.0); 8];
+                    sh.check(&map, &g, &proposed, &mut verdicts);
+                    let advised = verdicts[..vs.len()].iter().all(|v| matches!(v, Verdict::Advise(_)));
+                    if tick == 0 && (!advised || sh.held_in_junction() > 0) {
+                        return Ok(()); // an unsafe start: nothing to continue
+                    }
+                    prop_assert!(advised, "tick {}: {:?}", tick, &verdicts[..vs.len()]);
+                    prop_assert_eq!(sh.held_in_junction(), 0, "tick {}", tick);
+                    if tick == 0 {
+                        ran.set(ran.get() + 1);
+                    }
+                    // Everyone does exactly what it was told for one period; those at the end of their path leave.
+                    let mut next: heapless::Vec<Vehicle, 8> = heapless::Vec::new();
+                    for (v, verdict) in vs.iter().zip(verdicts.iter()) {
+                        let Verdict::Advise(a) = *verdict else { unreachable!() };
+                        let mut t = [0.0; HORIZON_STEPS + 1];
+                        sh.roll(v, a, &mut t);
+                        let speed = (v.speed_mps + a * 0.1).clamp(0.0, sh.config().max_speed_mps);
+                        if t[1] < map.path(v.path).unwrap().length_m {
+                            let _ = next.push(Vehicle { s_m: t[1], speed_mps: speed, ..*v });
+                        }
+                    }
+                    vs = next;
+                    // And nobody touches: no two bodies on one lane overlap, none meet at a crossing point.
+                    for (i, a) in vs.iter().enumerate() {
+                        for b in &vs[i + 1..] {
+                            let (pa, pb) = (map.path(a.path).unwrap(), map.path(b.path).unwrap());
+                            let lane_gap = if pa.approach == pb.approach
+                                && a.s_m.max(b.s_m) - VEHICLE_LENGTH_M < pa.entry_m + DIVERGE_M
+                            {
+                                Some((a.s_m - b.s_m).abs())
+                            } else if pa.exit == pb.exit && a.s_m > pa.exit_m && b.s_m > pb.exit_m {
+                                Some(((a.s_m - pa.exit_m) - (b.s_m - pb.exit_m)).abs())
+                            } else {
+                                None
+                            };
+                            prop_assert!(
+                                lane_gap.is_none_or(|g| g >= VEHICLE_LENGTH_M),
+                                "tick {}: {:?} {:?}",
+                                tick,
+                                a,
+                                b
+                            );
+                            if let Some((sa, sb)) = map.conflict(a.path, b.path)
+                                && map.conflict_point(a.path, b.path).unwrap().kind == ConflictKind::Crossing
+                            {
+                                let on = |s: f32, p: f32| s > p - 1.0 && s - VEHICLE_LENGTH_M < p + 1.0;
+                                prop_assert!(!(on(a.s_m, sa) && on(b.s_m, sb)), "tick {}: {:?} {:?}", tick, a, b);
+                            }
+                        }
+                    }
+                }
+                Ok(())
+            })
+            .unwrap();
+        assert!(ran.get() > 50, "only {} scenes started safely", ran.get());
+    }
+
+    /// Keep clear: braking gently would bring a lone vehicle to rest 1.3 m into the first conflict zone of its
+    /// path (the straight movement's crossing with a left turn), where it would block that movement for as
+    /// long as it waits; the shield has it brake harder and wait before the zone instead.
+    #[test]
+    fn a_vehicle_is_not_brought_to_rest_in_a_conflict_zone_ahead() {
+        let map = IntersectionMap::paper();
+        let sh = shield();
+        let path = map.path(1).unwrap();
+        assert_eq!(path.turn, crate::map::Turn::Straight);
+        let first_zone = (0..map.path_count() as u8)
+            .filter_map(|other| map.conflict_point(1, other))
+            .map(|p| (if p.path_a == 1 { p.s_a_m } else { p.s_b_m }) - sh.zone_radius_m(p))
+            .fold(f32::INFINITY, f32::min);
+        // At 6.5 m/s, −2.25 m/s² stops in 9.4 m (2.9 s, inside the horizon), −4.5 m/s² in 4.7 m.
+        let at = first_zone + 1.3 - 6.5 * 6.5 / 4.5;
+        let mut g = G::new();
+        g.build(&map, &[vehicle(1, 1, at, 6.5)], 0.5).unwrap();
+        let mut proposed = [0.0; 8];
+        proposed[0] = -2.25;
+        let mut verdicts = [Verdict::Advise(0.0); 8];
+        let mut sh = shield();
+        sh.check(&map, &g, &proposed, &mut verdicts);
+        assert_eq!(verdicts[0], Verdict::Advise(-4.5));
+        assert_eq!(sh.substituted(), 1);
+        // Short of the zone, the gentle stop stands.
+        let mut g = G::new();
+        g.build(&map, &[vehicle(1, 1, at - 2.0, 6.5)], 0.5).unwrap();
+        sh.check(&map, &g, &proposed, &mut verdicts);
+        assert_eq!(verdicts[0], Verdict::Advise(-2.25));
     }
 }

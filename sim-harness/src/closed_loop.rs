@@ -150,6 +150,11 @@ pub struct RunResult {
     pub advised: u64,
     /// Of `advised`: safe alternatives the shield chose instead of a failing proposal.
     pub substituted: u64,
+    /// Of `advised`: options only safe for the shield's grace time, none being safe for its horizon.
+    pub deferred: u64,
+    /// Of `advised`: vehicles inside the junction the shield found no option for that is safe for its grace
+    /// time (advised the least unsafe one instead of local planning).
+    pub held_in_junction: u64,
     /// Local-planning advisories sent.
     pub local_planning: u64,
 }
@@ -379,6 +384,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 auth_failures: 0,
                 advised: 0,
                 substituted: 0,
+                deferred: 0,
+                held_in_junction: 0,
                 local_planning: 0,
             },
             started: std::time::Instant::now(),
@@ -603,6 +610,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             + stats.rejected_table_full;
         (self.result.advised, self.result.substituted, self.result.local_planning) =
             (stats.advised, stats.substituted, stats.local_planning);
+        (self.result.deferred, self.result.held_in_junction) = (stats.deferred, stats.held_in_junction);
         self.result.auth_failures = stats.rejected_unauthenticated
             + stats.rejected_tampered
             + stats.rejected_wrong_key

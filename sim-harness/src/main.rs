@@ -804,6 +804,8 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         "advisories": {
             "advised": r.advised,
             "substituted_by_the_shield": r.substituted,
+            "deferred_by_the_shield": r.deferred,
+            "held_in_junction_by_the_shield": r.held_in_junction,
             "local_planning": r.local_planning,
         },
         "mean_reward": {
