@@ -24,10 +24,11 @@
 //! junction could no longer stop for a crossing one a few ticks later, both were handed to their planners
 //! inside the junction, and they collided.)
 //!
-//! **Keep clear.** Of the safe options, those that do not bring the vehicle to rest with its body in a
-//! conflict zone it has not yet reached come first: a vehicle standing in another movement's zone blocks
-//! it for as long as it stands, and four of them inside the junction were measured to block each other for
-//! good.
+//! **Keep clear.** For a vehicle not yet through the box its path's conflict zones span, the safe options
+//! that do not bring it to rest inside the box come first (a box junction's rule: enter only to get through,
+//! and once in, do not stop there unless the others leave no choice). A vehicle standing in another movement's zone blocks it for as long as it stands; one
+//! that enters the first zone of its path and then stops for the next stands in the first, and four such
+//! vehicles were measured in SUMO blocking each other for good.
 //!
 //! **No safe option.** The continuation is only as exact as the vehicles' obedience and the horizon's end (a
 //! follower's plan checked over 3 s is not checked at 3.1 s; the headway check also asks that the follower
@@ -223,18 +224,24 @@ impl<const N: usize> Shield<N> {
             .map(|a| a.accel_mps2)
     }
 
-    /// Whether `trajectory` brings the vehicle to rest with its body in the zone of a conflict point on its
-    /// path that its front has not reached yet.
-    fn stops_in_a_zone(&self, map: &IntersectionMap, vehicle: &Vehicle, trajectory: &Trajectory) -> bool {
-        let (end, before) = (trajectory[HORIZON_STEPS], trajectory[HORIZON_STEPS - 1]);
-        if end > before {
-            return false; // still moving at the end of the horizon
-        }
-        (0..map.path_count() as u8).filter_map(|other| map.conflict_point(vehicle.path, other)).any(|point| {
+    /// Whether a vehicle not yet through the box its path's conflict zones span would, on `trajectory`, come
+    /// to rest with its body in it. A
+    /// vehicle that enters only zone A and then stops for zone B stands in A: four such vehicles were measured
+    /// in SUMO blocking each other for good, each past the first zone of its path.
+    fn rests_in_the_box(&self, map: &IntersectionMap, vehicle: &Vehicle, trajectory: &Trajectory) -> bool {
+        let (mut first, mut last) = (f32::INFINITY, f32::NEG_INFINITY);
+        for point in (0..map.path_count() as u8).filter_map(|other| map.conflict_point(vehicle.path, other)) {
             let s = if point.path_a == vehicle.path { point.s_a_m } else { point.s_b_m };
             let radius = self.zone_radius_m(point);
-            vehicle.s_m < s - radius && end > s - radius && end - VEHICLE_LENGTH_M < s + radius
-        })
+            (first, last) = (first.min(s - radius), last.max(s + radius));
+        }
+        if vehicle.s_m - VEHICLE_LENGTH_M >= last {
+            return false; // through the box (or no zones): nothing to keep clear of
+        }
+        // At rest within the horizon; one that rests later is judged again when it does (a harder braking
+        // then still stops in half the distance). Judging it now would refuse every gentle braking far out.
+        let end = trajectory[HORIZON_STEPS];
+        end <= trajectory[HORIZON_STEPS - 1] && end > first && end - VEHICLE_LENGTH_M < last
     }
 
     fn roll(&self, v: &Vehicle, accel: f32, out: &mut Trajectory) {
@@ -345,7 +352,7 @@ impl<const N: usize> Shield<N> {
                 let mut trajectory = [0.0; HORIZON_STEPS + 1];
                 self.roll(vehicle, accel, &mut trajectory);
                 match self.first_violation(map, graph, slot, &trajectory, &stage) {
-                    None if !self.stops_in_a_zone(map, vehicle, &trajectory) => {
+                    None if !self.rests_in_the_box(map, vehicle, &trajectory) => {
                         choice = Some((k, accel, trajectory));
                         break;
                     }
@@ -656,8 +663,11 @@ mod tests {
             verdicts
         };
         let shallow = check(5, 1);
-        assert_eq!(shallow[0], Verdict::Advise(0.0));
+        // Standing in the box with its way clear, the waiting vehicle is told to drive on (keep clear); it
+        // still blocks the point for longer than the moving one can wait to decide.
+        assert_eq!(shallow[0], Verdict::Advise(5.0));
         assert_eq!(shallow[1], Verdict::Advise(-4.5));
+        // At the right angle driving on would take it into the moving vehicle's way: it waits.
         let right_angle = check(4, 1);
         assert_eq!(right_angle[0], Verdict::Advise(0.0));
         assert_eq!(right_angle[1], Verdict::Advise(0.0));
@@ -958,5 +968,10 @@ mod tests {
         g.build(&map, &[vehicle(1, 1, at - 2.0, 6.5)], 0.5).unwrap();
         sh.check(&map, &g, &proposed, &mut verdicts);
         assert_eq!(verdicts[0], Verdict::Advise(-2.25));
+        // 4 m closer, even −4.5 would rest in the box (0.6 m in): with nobody to yield to, it drives through.
+        let mut g = G::new();
+        g.build(&map, &[vehicle(1, 1, at + 4.0, 6.5)], 0.5).unwrap();
+        sh.check(&map, &g, &proposed, &mut verdicts);
+        assert_eq!(verdicts[0], Verdict::Advise(0.0));
     }
 }

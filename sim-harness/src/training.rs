@@ -249,7 +249,7 @@ pub fn plot_training(logs: &[PathBuf], grid: Option<f64>, out: &Path) -> Result<
     let label = match alignment {
         _ if n == 1 => "mean (1 seed: no band)".to_string(),
         Alignment::SharedSteps => format!("mean of {n} seeds"),
-        Alignment::Grid(g) => format!("mean of {n}, every {g} steps"),
+        Alignment::Grid(g) => format!("mean of {n}, {g}-step grid"),
     };
     let mut written = Vec::new();
     for (file, title, y_label, values) in [
@@ -268,7 +268,9 @@ pub fn plot_training(logs: &[PathBuf], grid: Option<f64>, out: &Path) -> Result<
         let s = summarise(&logs, values, alignment);
         let summary = Series {
             label: label.clone(),
-            lo: s.mean.iter().zip(&s.half_width).map(|(m, h)| m - h).collect(),
+            // Both quantities are counts or areas: a band below 0 (a t(1) band is ±12.7 standard errors)
+            // would only flatten the curves.
+            lo: s.mean.iter().zip(&s.half_width).map(|(m, h)| (m - h).max(0.0)).collect(),
             hi: s.mean.iter().zip(&s.half_width).map(|(m, h)| m + h).collect(),
             xs: s.steps,
             mean: s.mean,

@@ -112,19 +112,11 @@ fn different_steps_are_interpolated_onto_a_grid() {
     let a = write(&d, "a.csv", &seed_log(0, &[0, 100, 200, 300]));
     let b = write(&d, "b.csv", &seed_log(1, &[0, 200, 300, 400]));
     let out = d.join("plots");
-    let (code, err) = harness(&[
-        "plot-training",
-        "--log",
-        a.to_str().unwrap(),
-        "--log",
-        b.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (code, err) = plot_two(&a, &b, &out);
     assert_eq!(code, 0, "{err}");
     assert!(err.contains("interpolated linearly onto multiples of 100 steps"), "{err}");
     let svg = std::fs::read_to_string(out.join("training_crashes.svg")).unwrap();
-    assert!(legend_texts(&svg).contains("mean of 2, every 100 steps"), "{}", legend_texts(&svg));
+    assert!(legend_texts(&svg).contains("mean of 2, 100-step grid"), "{}", legend_texts(&svg));
     let logs = [TrainingLog::read(&a).unwrap(), TrainingLog::read(&b).unwrap()];
     assert_eq!(default_grid(&logs), 100.0);
     // Up to the shorter log's end; b at step 100 is halfway between its evaluations at 0 (1.0) and 200 (3.0).
@@ -195,4 +187,39 @@ fn quoted_cells_crlf_and_a_bom_are_read() {
         (log.steps.clone(), log.hypervolume.clone(), log.front_size.clone()),
         (vec![0.0], vec![1.25], vec![2.0])
     );
+}
+
+/// Two seeds far apart give a t(1) band of ±12.7 standard errors; collisions and hypervolume cannot be
+/// negative, so the band stops at 0 and the axis shows no negative value.
+#[test]
+fn the_band_stops_at_zero() {
+    let d = dir("zero");
+    let a = write(&d, "a.csv", "step,hypervolume,collisions,front_size\n0,0.5,0,3\n100,1,2,3\n");
+    let b = write(&d, "b.csv", "step,hypervolume,collisions,front_size\n0,12,90,3\n100,14,80,3\n");
+    let out = d.join("plots");
+    let (code, err) = plot_two(&a, &b, &out);
+    assert_eq!(code, 0, "{err}");
+    for name in ["training_hypervolume.svg", "training_crashes.svg"] {
+        let svg = std::fs::read_to_string(out.join(name)).unwrap();
+        assert_eq!(classes(&svg, "band"), 1, "{name}");
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        let negative: Vec<&str> = doc
+            .descendants()
+            .filter_map(|n| n.text())
+            .filter(|t| t.trim().parse::<f64>().is_ok_and(|v| v < 0.0))
+            .collect();
+        assert!(negative.is_empty(), "{name}: negative axis labels {negative:?}");
+    }
+}
+
+fn plot_two(a: &Path, b: &Path, out: &Path) -> (i32, String) {
+    harness(&[
+        "plot-training",
+        "--log",
+        a.to_str().unwrap(),
+        "--log",
+        b.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
 }
