@@ -439,9 +439,11 @@ pub struct BandPoint {
     pub omega: f64,
     /// Line.
     pub fit: f64,
-    /// Lower end of the 95 % band of the mean.
+    /// Lower end of the 95 % band of the mean (NaN, written `null`, from a two-point fit).
+    #[serde(deserialize_with = "pareto::f64_or_nan")]
     pub lower: f64,
     /// Upper end.
+    #[serde(deserialize_with = "pareto::f64_or_nan")]
     pub upper: f64,
 }
 

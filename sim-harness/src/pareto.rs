@@ -220,6 +220,12 @@ pub fn t_quantile_975(dof: usize) -> f64 {
     }
 }
 
+/// For `#[serde(deserialize_with)]` on an `f64` that may be NaN: serde_json writes NaN as `null`, and this
+/// reads `null` back as NaN (a report with a two-point fit must read back like any other).
+pub fn f64_or_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// Ordinary least-squares line with what its 95 % confidence band of the mean needs.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LinearFit {
@@ -234,8 +240,10 @@ pub struct LinearFit {
     /// Σ (x − x̄)².
     pub sxx: f64,
     /// Residual standard deviation, √(SSE / (n − 2)); NaN for n = 2.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub residual_sd: f64,
     /// t quantile (0.975, n − 2 dof) of the band; NaN for n = 2.
+    #[serde(deserialize_with = "f64_or_nan")]
     pub t: f64,
 }
 
@@ -356,6 +364,18 @@ mod tests {
         let two = kmeans(&pts[..2], 3, 0);
         assert_eq!(two.labels, vec![0, 1]);
         assert_eq!(kmeans(&[(1.0, 1.0); 4], 3, 0).labels.len(), 4);
+    }
+
+    /// A two-point fit has no band (NaN, written `null`) and reads back from JSON all the same.
+    #[test]
+    fn a_two_point_fit_round_trips_through_json() {
+        let f = linear_fit_with_band(&[0.0, 1.0], &[1.0, 3.0]).unwrap();
+        assert!(f.residual_sd.is_nan() && f.t.is_nan() && f.band(0.5).is_nan());
+        let text = serde_json::to_string(&f).unwrap();
+        assert!(text.contains("\"residual_sd\":null"), "{text}");
+        let back: LinearFit = serde_json::from_str(&text).unwrap();
+        assert_eq!((back.slope, back.n), (2.0, 2));
+        assert!(back.residual_sd.is_nan() && back.t.is_nan());
     }
 
     #[test]
