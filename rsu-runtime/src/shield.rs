@@ -26,9 +26,10 @@
 //!
 //! **Keep clear.** For a vehicle not yet through the box its path's conflict zones span, the safe options
 //! that do not bring it to rest inside the box come first (a box junction's rule: enter only to get through,
-//! and once in, do not stop there unless the others leave no choice). A vehicle standing in another movement's zone blocks it for as long as it stands; one
-//! that enters the first zone of its path and then stops for the next stands in the first, and four such
-//! vehicles were measured in SUMO blocking each other for good.
+//! and once in, do not stop there unless the others leave no choice). A vehicle standing in another
+//! movement's zone blocks it for as long as it stands; one that enters the first zone of its path and then
+//! stops for the next stands in the first, and four such vehicles were measured in SUMO blocking each other
+//! for good.
 //!
 //! **No safe option.** The continuation is only as exact as the vehicles' obedience and the horizon's end (a
 //! follower's plan checked over 3 s is not checked at 3.1 s; the headway check also asks that the follower
@@ -44,8 +45,9 @@
 //! has unknown future motion, bounded by braking at `fallback_decel` and accelerating at `fallback_accel` up
 //! to the speed limit; a last check of every pair against those bounds sends the vehicles of a pair in
 //! conflict within the grace time that are still outside the junction to local planning, repeated until no
-//! further vehicle fails (at most `N` rounds). NaN or infinite proposals never pass. Nothing allocates; the trajectories live in the shield
-//! (`3 × N × (steps + 1)` floats) and so does the memory of the last advice (`N` entries).
+//! further vehicle fails (at most `N` rounds). NaN or infinite proposals never pass. Nothing allocates; the
+//! trajectories live in the shield (`3 × N × (steps + 1)` floats) and so does the memory of the last advice
+//! (`N` entries).
 
 use crate::graph::{DIVERGE_M, Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
 use crate::map::{ConflictKind, ConflictPoint, IntersectionMap};
@@ -210,11 +212,6 @@ impl<const N: usize> Shield<N> {
         self.deferred
     }
 
-    /// Forgets the advice of earlier checks, as for a new scene: every vehicle's reserve is braking again.
-    pub fn forget(&mut self) {
-        self.remembered = 0;
-    }
-
     /// The acceleration the last check advised `vehicle`, if it may be continued from where it is now.
     fn remembered_advice(&self, vehicle: &Vehicle) -> Option<f32> {
         self.last[..self.remembered]
@@ -224,17 +221,22 @@ impl<const N: usize> Shield<N> {
             .map(|a| a.accel_mps2)
     }
 
-    /// Whether a vehicle not yet through the box its path's conflict zones span would, on `trajectory`, come
-    /// to rest with its body in it. A
-    /// vehicle that enters only zone A and then stops for zone B stands in A: four such vehicles were measured
-    /// in SUMO blocking each other for good, each past the first zone of its path.
-    fn rests_in_the_box(&self, map: &IntersectionMap, vehicle: &Vehicle, trajectory: &Trajectory) -> bool {
+    /// The box the conflict zones of `path` span, `(first, last)` along it (empty if it has none).
+    fn box_span(&self, map: &IntersectionMap, path: u8) -> (f32, f32) {
         let (mut first, mut last) = (f32::INFINITY, f32::NEG_INFINITY);
-        for point in (0..map.path_count() as u8).filter_map(|other| map.conflict_point(vehicle.path, other)) {
-            let s = if point.path_a == vehicle.path { point.s_a_m } else { point.s_b_m };
+        for point in (0..map.path_count() as u8).filter_map(|other| map.conflict_point(path, other)) {
+            let s = if point.path_a == path { point.s_a_m } else { point.s_b_m };
             let radius = self.zone_radius_m(point);
             (first, last) = (first.min(s - radius), last.max(s + radius));
         }
+        (first, last)
+    }
+
+    /// Whether a vehicle not yet through its path's box `(first, last)` ([`Shield::box_span`]) would, on
+    /// `trajectory`, come to rest with its body in it. A vehicle that enters only zone A and then stops for
+    /// zone B stands in A: four such vehicles were measured in SUMO blocking each other for good, each past
+    /// the first zone of its path.
+    fn rests_in_the_box(vehicle: &Vehicle, (first, last): (f32, f32), trajectory: &Trajectory) -> bool {
         if vehicle.s_m - VEHICLE_LENGTH_M >= last {
             return false; // through the box (or no zones): nothing to keep clear of
         }
@@ -291,7 +293,6 @@ impl<const N: usize> Shield<N> {
         self.clamp_only(graph, proposed, verdicts);
         self.substituted = 0;
         self.held = 0;
-        self.deferred = 0;
         let mut stage = [Stage::Local; N];
         let mut order = [0u8; N];
         let mut progress = [0.0f32; N];
@@ -348,11 +349,12 @@ impl<const N: usize> Shield<N> {
             let mut choice = None;
             let mut fallback = None;
             let mut longest: Option<(usize, usize, f32, Trajectory)> = None;
+            let span = self.box_span(map, vehicle.path);
             for (k, &accel) in candidates.iter().enumerate() {
                 let mut trajectory = [0.0; HORIZON_STEPS + 1];
                 self.roll(vehicle, accel, &mut trajectory);
                 match self.first_violation(map, graph, slot, &trajectory, &stage) {
-                    None if !self.rests_in_the_box(map, vehicle, &trajectory) => {
+                    None if !Self::rests_in_the_box(vehicle, span, &trajectory) => {
                         choice = Some((k, accel, trajectory));
                         break;
                     }
@@ -457,8 +459,8 @@ impl<const N: usize> Shield<N> {
     /// What the shield assumes of a slot at `stage`.
     fn motion(&self, slot: usize, stage: Stage) -> Motion<'_> {
         match stage {
-            Stage::Advised => (&self.chosen[slot], &self.chosen[slot]),
-            Stage::Undecided => (&self.chosen[slot], &self.chosen[slot]),
+            // `chosen` holds the advice once decided and the reserve before.
+            Stage::Advised | Stage::Undecided => (&self.chosen[slot], &self.chosen[slot]),
             Stage::Local => (&self.brake[slot], &self.surge[slot]),
         }
     }
