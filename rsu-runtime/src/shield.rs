@@ -781,7 +781,11 @@ mod tests {
     }
 
     /// The shield's output passes the shield unchanged: what it advises is exactly what it would accept, on
-    /// random busy scenes of the paper map with random proposals (local planners stay local).
+    /// random busy scenes of the paper map with random proposals (local planners stay local). The second
+    /// check is by a fresh shield: the first one now remembers its advice and so assumes other reserves (its
+    /// advice instead of hard braking), a different question with possibly a better answer (measured: braking
+    /// to rest in the box against a crossing vehicle's assumed hard braking, holding speed once it is known to
+    /// accelerate through).
     #[test]
     fn advice_passes_the_shield_again_unchanged() {
         use proptest::prelude::*;
@@ -811,6 +815,7 @@ mod tests {
                     Verdict::LocalPlanning(_) => f32::NAN,
                 });
                 let mut second = [Verdict::Advise(0.0); 8];
+                let mut sh = shield();
                 sh.check(&map, &g, &again, &mut second);
                 for (a, b) in first.iter().zip(second.iter()) {
                     match (a, b) {
