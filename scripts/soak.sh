@@ -2,7 +2,7 @@
 # Soak test: long ω sweeps in real SUMO with the release binary, shield on at 1200, 1800 and 2400 veh/h and
 # shield off at 1200 veh/h, then a table of collisions per run (one run = one ω) and per simulated hour, and of
 # runs that stalled (gridlock: no trip finished for 120 s).
-#   scripts/soak.sh [HOURS=10] [OMEGAS=11]
+#   scripts/soak.sh [HOURS=10] [OMEGAS=11] [SWEEPS="1200:on 1800:on 2400:on 1200:off"]
 # Each sweep is `sim-harness eval --duration HOURS*3600 --omegas OMEGAS --shield on|off --demand D` into
 # results/soak/<demand>_shield_<on|off>/ (log beside it); rerunning resumes from the finished jobs. The table
 # is printed and written to results/soak/summary.txt. Exits 1 if a sweep failed (the others still run).
@@ -10,6 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 hours=${1:-10}
 omegas=${2:-11}
+sweep_list=${3:-"1200:on 1800:on 2400:on 1200:off"}
 if ! duration=$(awk -v h="$hours" 'BEGIN { if (h !~ /^[0-9]*\.?[0-9]+$/ || h + 0 <= 0) exit 1; printf "%g", h * 3600 }'); then
   echo "soak.sh: HOURS must be a positive number, got '$hours'" >&2
   exit 2
@@ -28,8 +29,13 @@ bin=target/release/sim-harness
 
 failed=0
 sweeps=()
-for run in "1200 on" "1800 on" "2400 on" "1200 off"; do
-  read -r demand shield <<<"$run"
+for run in $sweep_list; do
+  if ! [[ "$run" =~ ^[1-9][0-9]*:(on|off)$ ]]; then
+    echo "soak.sh: a sweep is DEMAND:on|off (veh/h and shield), got '$run'" >&2
+    exit 2
+  fi
+  demand=${run%%:*}
+  shield=${run##*:}
   name="${demand}_shield_${shield}"
   sweeps+=("$name")
   echo "== $name: eval --duration $duration --omegas $omegas --shield $shield --demand $demand" >&2

@@ -25,11 +25,14 @@
 //! inside the junction, and they collided.)
 //!
 //! **Keep clear.** For a vehicle not yet through the box its path's conflict zones span, the safe options
-//! that do not bring it to rest inside the box come first (a box junction's rule: enter only to get through,
-//! and once in, do not stop there unless the others leave no choice). A vehicle standing in another
-//! movement's zone blocks it for as long as it stands; one that enters the first zone of its path and then
-//! stops for the next stands in the first, and four such vehicles were measured in SUMO blocking each other
-//! for good.
+//! that do not leave it stalled inside the box at the horizon's end come first (a box junction's rule: enter
+//! only to get through, and once in, do not stop there unless the others leave no choice). Stalled is at
+//! rest, or crawling or slowing at a speed that would not get it out within another horizon; a vehicle that
+//! gains speed is getting out. A vehicle standing in another movement's zone blocks it for as long as it
+//! stands; one that enters the first zone of its path and then stops for the next stands in the first. Four
+//! vehicles that had crawled into each other's zones at 0.2–2 m/s (holding a crawl never reaches the next
+//! zone within the horizon, so it looked safe and not at rest) were measured in SUMO blocking each other for
+//! good at 2400 veh/h.
 //!
 //! **No safe option.** The continuation is only as exact as the vehicles' obedience and the horizon's end (a
 //! follower's plan checked over 3 s is not checked at 3.1 s; the headway check also asks that the follower
@@ -65,6 +68,8 @@ const GRACE_STEPS: usize = 15;
 /// How far a remembered vehicle may be from where its advice would have taken it, m, for the advice to be
 /// continued (further, the report is of another vehicle under a reused id, or of one that did not follow).
 const CONTINUATION_TOLERANCE_M: f32 = 2.0;
+/// Below this speed a vehicle gaining speed in the box is still crawling, m/s (see `stalls_in_the_box`).
+const CRAWL_MPS: f32 = 1.0;
 
 /// Shield parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -233,17 +238,26 @@ impl<const N: usize> Shield<N> {
     }
 
     /// Whether a vehicle not yet through its path's box `(first, last)` ([`Shield::box_span`]) would, on
-    /// `trajectory`, come to rest with its body in it. A vehicle that enters only zone A and then stops for
-    /// zone B stands in A: four such vehicles were measured in SUMO blocking each other for good, each past
-    /// the first zone of its path.
-    fn rests_in_the_box(vehicle: &Vehicle, (first, last): (f32, f32), trajectory: &Trajectory) -> bool {
+    /// `trajectory`, be left in it when the horizon ends without the motion to get out: at rest, or holding
+    /// or losing speed (or gaining it below [`CRAWL_MPS`]) at a speed that would not take its rear past the
+    /// box within another horizon. A vehicle that enters only zone A and then stops for zone B stands in A;
+    /// one that crawls in stands there too once its way is blocked: four vehicles that had crawled 3.5–6 m
+    /// in at 0.2–2 m/s, each into another's zone, were measured in SUMO blocking each other for good.
+    fn stalls_in_the_box(&self, vehicle: &Vehicle, (first, last): (f32, f32), trajectory: &Trajectory) -> bool {
         if vehicle.s_m - VEHICLE_LENGTH_M >= last {
             return false; // through the box (or no zones): nothing to keep clear of
         }
-        // At rest within the horizon; one that rests later is judged again when it does (a harder braking
-        // then still stops in half the distance). Judging it now would refuse every gentle braking far out.
+        // Judged where the horizon ends; one that would stall later is judged again when it gets closer (a
+        // harder braking then still stops in half the distance). Judging it now would refuse every gentle
+        // braking far out.
         let end = trajectory[HORIZON_STEPS];
-        end <= trajectory[HORIZON_STEPS - 1] && end > first && end - VEHICLE_LENGTH_M < last
+        if end <= first || end - VEHICLE_LENGTH_M >= last {
+            return false;
+        }
+        let dt = self.config.dt_s;
+        let (start_mps, end_mps) = ((trajectory[1] - trajectory[0]) / dt, (end - trajectory[HORIZON_STEPS - 1]) / dt);
+        let getting_going = end_mps > start_mps && end_mps >= CRAWL_MPS;
+        !getting_going && end_mps * HORIZON_STEPS as f32 * dt < last + VEHICLE_LENGTH_M - end
     }
 
     fn roll(&self, v: &Vehicle, accel: f32, out: &mut Trajectory) {
@@ -354,7 +368,7 @@ impl<const N: usize> Shield<N> {
                 let mut trajectory = [0.0; HORIZON_STEPS + 1];
                 self.roll(vehicle, accel, &mut trajectory);
                 match self.first_violation(map, graph, slot, &trajectory, &stage) {
-                    None if !Self::rests_in_the_box(vehicle, span, &trajectory) => {
+                    None if !self.stalls_in_the_box(vehicle, span, &trajectory) => {
                         choice = Some((k, accel, trajectory));
                         break;
                     }
@@ -980,5 +994,33 @@ mod tests {
         g.build(&map, &[vehicle(1, 1, at + 4.0, 6.5)], 0.5).unwrap();
         sh.check(&map, &g, &proposed, &mut verdicts);
         assert_eq!(verdicts[0], Verdict::Advise(0.0));
+    }
+
+    /// Keep clear against a crawl: holding 0.6 m/s half a metre before the first zone never reaches the next
+    /// zone within the horizon and never comes to rest, but leaves the vehicle standing in the first zone as
+    /// soon as anything crosses ahead of it. It stops short instead; from rest a gentle start is not a crawl,
+    /// and a vehicle already crawling inside with its way clear is told to get out.
+    #[test]
+    fn a_vehicle_does_not_crawl_into_the_box() {
+        let map = IntersectionMap::paper();
+        let sh = shield();
+        let first_zone = (0..map.path_count() as u8)
+            .filter_map(|other| map.conflict_point(1, other))
+            .map(|p| (if p.path_a == 1 { p.s_a_m } else { p.s_b_m }) - sh.zone_radius_m(p))
+            .fold(f32::INFINITY, f32::min);
+        let advice = |at: f32, speed: f32, proposal: f32| {
+            let mut g = G::new();
+            g.build(&map, &[vehicle(1, 1, at, speed)], 0.5).unwrap();
+            let mut proposed = [0.0; 8];
+            proposed[0] = proposal;
+            let mut verdicts = [Verdict::Advise(0.0); 8];
+            shield().check(&map, &g, &proposed, &mut verdicts);
+            verdicts[0]
+        };
+        assert_eq!(advice(first_zone - 0.5, 0.6, 0.0), Verdict::Advise(-2.25));
+        assert_eq!(advice(first_zone - 0.5, 0.0, 0.5), Verdict::Advise(0.5));
+        assert_eq!(advice(first_zone + 1.0, 0.3, 0.0), Verdict::Advise(5.0));
+        // Holding a brisk speed through the box is getting through, not crawling.
+        assert_eq!(advice(first_zone - 0.5, 8.0, 0.0), Verdict::Advise(0.0));
     }
 }

@@ -109,6 +109,13 @@ pub const FORENSICS_DECISIONS: usize = 30;
 /// minutes without one is a gridlock (or a policy that parks everybody), not a queue.
 pub const STALL_AFTER_S: f64 = 120.0;
 
+/// How long before the last finished trip a stall's history starts, s: the gridlock forms in the minute or so
+/// before the last vehicle gets out, and its history shows who stopped where under which advice.
+pub const STALL_LEAD_S: f64 = 30.0;
+
+/// Decisions the loop keeps: enough for a stall's history ([`STALL_LEAD_S`] + [`STALL_AFTER_S`] at 10 Hz).
+const KEPT_DECISIONS: usize = ((STALL_LEAD_S + STALL_AFTER_S) / DT_S) as usize + 1;
+
 /// Everything a run measured.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunResult {
@@ -134,6 +141,9 @@ pub struct RunResult {
     pub stalled_at_s: Option<f64>,
     /// Every vehicle in the network when the run stalled, and what the RSU last told it.
     pub stall_forensics: Vec<ControlRecord>,
+    /// Every decision from [`STALL_LEAD_S`] before the last finished trip up to the stall (oldest first): how
+    /// the gridlock formed.
+    pub stall_history: Vec<ControlRecord>,
     /// The SUMO outputs of the run (tripinfo), for cross-checks.
     pub tripinfo: PathBuf,
     /// Wall time of the loop, s.
@@ -313,7 +323,7 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     by_number: HashMap<u32, (String, f64)>,
     /// SUMO id → (lane, position) in the last step, for the forensics.
     lane_of: HashMap<String, (String, f64)>,
-    /// The last decisions' control records, newest last.
+    /// The last [`KEPT_DECISIONS`] decisions' control records, newest last.
     recent: VecDeque<Vec<ControlRecord>>,
     /// Simulation time of the last finished trip or empty network, s.
     progress_s: f64,
@@ -362,7 +372,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             frame: [0u8; MAX_COBS_FRAME_LEN],
             by_number: HashMap::new(),
             lane_of: HashMap::new(),
-            recent: VecDeque::with_capacity(FORENSICS_DECISIONS + 1),
+            recent: VecDeque::with_capacity(KEPT_DECISIONS + 1),
             progress_s: 0.0,
             now_ms: 0,
             time_s: 0.0,
@@ -377,6 +387,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 collision_forensics: Vec::new(),
                 stalled_at_s: None,
                 stall_forensics: Vec::new(),
+                stall_history: Vec::new(),
                 tripinfo: prepared.files.tripinfo.clone(),
                 wall_s: 0.0,
                 reports_accepted: 0,
@@ -412,8 +423,9 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         self.now_ms = now_ms;
         self.time_s = step.time;
         let collided: std::collections::HashSet<&str> = step.colliding.iter().map(String::as_str).collect();
+        let forensics = self.recent.len().saturating_sub(FORENSICS_DECISIONS)..;
         for id in &step.colliding {
-            let records = self.recent.iter().flatten().filter(|r| &r.vehicle == id);
+            let records = self.recent.range(forensics.clone()).flatten().filter(|r| &r.vehicle == id);
             self.result.collision_forensics.extend(records.cloned());
         }
         for id in &step.departed {
@@ -449,6 +461,9 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             // The last decision's records hold every vehicle the RSU saw, and what it told each.
             self.result.stalled_at_s = Some(step.time);
             self.result.stall_forensics = self.recent.back().cloned().unwrap_or_default();
+            let since = self.progress_s - STALL_LEAD_S;
+            let history = self.recent.iter().flatten().filter(|r| r.time_s >= since);
+            self.result.stall_history = history.cloned().collect();
         }
         // Reports, through the wire format and the RSU's own decoder.
         self.by_number.clear();
@@ -525,7 +540,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
 
     /// The RSU builds its graph ([`Rsu::observe`]); vehicles it cannot control get their commands now.
     fn observe(&mut self) -> Result<Decided, String> {
-        if self.recent.len() == FORENSICS_DECISIONS {
+        if self.recent.len() == KEPT_DECISIONS {
             let mut oldest = self.recent.pop_front().unwrap_or_default();
             oldest.clear();
             self.recent.push_back(oldest); // reuse its allocation

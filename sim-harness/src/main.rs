@@ -784,8 +784,9 @@ fn fmt_opt(value: Option<f64>, unit: &str) -> String {
 }
 
 /// Writes run.json (summary and trips), trips.csv, steps.csv, collisions.csv (what the RSU told each
-/// colliding vehicle over the 3 s before; only the header without a collision) and stall.csv (every vehicle
-/// in the network when the run stalled, if it did), each atomically.
+/// colliding vehicle over the 3 s before; only the header without a collision), stall.csv (every vehicle
+/// in the network when the run stalled, if it did) and stall_history.csv (every decision from
+/// [`closed_loop::STALL_LEAD_S`] before the last finished trip up to the stall), each atomically.
 fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Option<f64>) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let summary = serde_json::json!({
@@ -853,7 +854,8 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         format!("{:.1},{},{},{:.2},{:.2},{accel},{reason}", c.time_s, c.vehicle, c.lane, c.lane_position_m, c.speed_mps)
     };
     write("collisions.csv", csv(control_header, &r.collision_forensics, control_line))?;
-    write("stall.csv", csv(control_header, &r.stall_forensics, control_line))
+    write("stall.csv", csv(control_header, &r.stall_forensics, control_line))?;
+    write("stall_history.csv", csv(control_header, &r.stall_history, control_line))
 }
 
 fn mean(values: impl Iterator<Item = f64>) -> Option<f64> {

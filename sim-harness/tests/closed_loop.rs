@@ -179,12 +179,22 @@ fn a_run_in_which_no_trip_finishes_is_reported_as_stalled_with_every_vehicle_in_
     assert!(vehicles >= 5, "only {vehicles} vehicles in the network");
     assert_eq!(result.stall_forensics.len(), vehicles);
     assert!(result.stall_forensics.iter().all(|c| c.speed_mps < 0.1 && (c.time_s - stalled_at).abs() < 0.25));
+    // The history shows the stall forming: every decision since the network was last empty (more than
+    // STALL_AFTER_S before), oldest first, ending with the last decision's records.
+    let history = &result.stall_history;
+    assert!(history.windows(2).all(|w| w[0].time_s <= w[1].time_s), "history out of order");
+    let first = history.first().expect("a stall has a history").time_s;
+    assert!(stalled_at - first > STALL_AFTER_S - 10.0, "history starts at {first} s, stall at {stalled_at} s");
+    let last_decision = &history[history.len() - result.stall_forensics.len()..];
+    assert!(
+        last_decision.iter().zip(&result.stall_forensics).all(|(a, b)| a.vehicle == b.vehicle && a.time_s == b.time_s)
+    );
     // The same demand under the shipped policy flows: no stall.
     let flowing = config("no-stall");
     let result = run(&flowing, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
     assert!(!result.trips.is_empty());
     assert_eq!(result.stalled_at_s, None);
-    assert!(result.stall_forensics.is_empty());
+    assert!(result.stall_forensics.is_empty() && result.stall_history.is_empty());
     for c in [parked, flowing] {
         let _ = std::fs::remove_dir_all(c.work_dir);
     }
