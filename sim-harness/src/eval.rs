@@ -182,7 +182,14 @@ pub struct JobKey {
     pub backend: String,
     /// Model label.
     pub model: String,
+    /// Fingerprint of the harness's and the runtime's code and scenario files ([`CODE_FINGERPRINT`]): a job
+    /// run by other code (another shield, say) is rerun. Absent from older job files, which are never reused.
+    #[serde(default)]
+    pub code: String,
 }
+
+/// Fingerprint of the code that built this binary (see `build.rs`).
+pub const CODE_FINGERPRINT: &str = env!("SIM_HARNESS_CODE_FINGERPRINT");
 
 /// One finished trip, as the evaluation keeps it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -593,6 +600,7 @@ where
                 shield: config.shield,
                 backend: config.backend.clone(),
                 model: config.model.clone(),
+                code: CODE_FINGERPRINT.to_string(),
             };
             let file = jobs_dir.join(format!("{}.json", job_name(i, e)));
             let reused = if config.gui { None } else { read_job(&file, &key) };

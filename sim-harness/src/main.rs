@@ -144,6 +144,16 @@ enum LoadedPolicy {
 }
 
 /// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name.
+/// The model's path and the start of its SHA-256: a retrained model at the same path is another model, and
+/// `eval` must not reuse the jobs of the old one.
+fn model_label(model: &Path) -> Result<String, String> {
+    use sha2::Digest;
+    let bytes = std::fs::read(model).map_err(|e| format!("{}: {e}", model.display()))?;
+    let digest = sha2::Sha256::digest(&bytes);
+    let hex: String = digest.iter().take(8).map(|b| format!("{b:02x}")).collect();
+    Ok(format!("{} (sha256 {hex}…)", model.display()))
+}
+
 fn load_policy(model: &Path, backend: Backend) -> Result<LoadedPolicy, String> {
     let named = |e: OnnxError| format!("{}: {e}", model.display());
     // The contract (parameter and declared input shapes) is checked alike for both backends.
@@ -504,7 +514,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 demand_veh_h: sim.demand,
                 seed: sim.seed,
                 backend: sim.backend.label().to_string(),
-                model: sim.model.display().to_string(),
+                model: model_label(&sim.model)?,
                 shield: sim.shield == OnOff::On,
                 jobs,
                 out_dir: out.clone(),

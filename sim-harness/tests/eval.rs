@@ -87,6 +87,16 @@ fn tiny_paper_sweep_writes_a_report_and_resumes() {
     assert_eq!(job_mtimes(&dir), before);
     assert_eq!(again.records, report.records);
 
+    // A job file that other code ran (another shield, say: the build's fingerprint differs) is rerun.
+    let job = dir.join("jobs").join("w001_e0000.json");
+    let mut stale: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&job).unwrap()).unwrap();
+    assert_eq!(stale["key"]["code"], eval::CODE_FINGERPRINT);
+    stale["key"]["code"] = "an older build".into();
+    std::fs::write(&job, serde_json::to_string(&stale).unwrap()).unwrap();
+    let rerun = eval::run_eval(&config, policy).expect("evaluation reruns the stale job");
+    assert_eq!((rerun.jobs_run, rerun.jobs_reused), (1, 2), "the stale job is rerun, the others reused");
+    assert_eq!(rerun.records, report.records, "the same code gives the same records");
+
     // A job file of another configuration (here: more ω, so ω index 1 is 1/3, not 1/2) is not reused.
     let more = EvalConfig { omegas: 4, ..config };
     let partial = eval::run_eval(&more, policy).expect("evaluation with 4 ω runs");
