@@ -969,10 +969,7 @@ mod tests {
         let sh = shield();
         let path = map.path(1).unwrap();
         assert_eq!(path.turn, crate::map::Turn::Straight);
-        let first_zone = (0..map.path_count() as u8)
-            .filter_map(|other| map.conflict_point(1, other))
-            .map(|p| (if p.path_a == 1 { p.s_a_m } else { p.s_b_m }) - sh.zone_radius_m(p))
-            .fold(f32::INFINITY, f32::min);
+        let (first_zone, _) = sh.box_span(&map, 1);
         // At 6.5 m/s, −2.25 m/s² stops in 9.4 m (2.9 s, inside the horizon), −4.5 m/s² in 4.7 m.
         let at = first_zone + 1.3 - 6.5 * 6.5 / 4.5;
         let mut g = G::new();
@@ -1004,10 +1001,7 @@ mod tests {
     fn a_vehicle_does_not_crawl_into_the_box() {
         let map = IntersectionMap::paper();
         let sh = shield();
-        let first_zone = (0..map.path_count() as u8)
-            .filter_map(|other| map.conflict_point(1, other))
-            .map(|p| (if p.path_a == 1 { p.s_a_m } else { p.s_b_m }) - sh.zone_radius_m(p))
-            .fold(f32::INFINITY, f32::min);
+        let (first_zone, _) = sh.box_span(&map, 1);
         let advice = |at: f32, speed: f32, proposal: f32| {
             let mut g = G::new();
             g.build(&map, &[vehicle(1, 1, at, speed)], 0.5).unwrap();
