@@ -3,7 +3,7 @@
     python -m model_export.train --scenario paper|reference --steps 300000 --seed S [--out runs/<scenario>/seed<S>]
         [--resume] [--harness PATH] [--start-steps 25000] [--batch-size 256] [--eval-every 5000]
         [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
-        [--episode-duration 0] [--shield off|on]
+        [--episode-duration 0] [--shield off|on] [--threads 1]
 
 The loop, top to bottom:
 
@@ -27,10 +27,14 @@ Outputs in `--out`: `training.csv` (one row per evaluation), `episodes.csv`, `be
 `checkpoint/`, `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written
 atomically.
 
-Cost (reference scenario, release harness, shared 2-core VM): ~31 steps/s once updates start, of which the TD3
-update is ~80 % (256 small graphs: per-op overhead, not arithmetic), sampling and packing ~12 %, the
-environment ~1 %; an evaluation with the defaults (11 ω × 10 episodes, 2 jobs) takes ~14 s. 300 000 steps
-project to ~2.7 h.
+Cost (reference scenario, release harness): on the 2-core AVX2 VM of 2026-12-17, 20 steps/s once updates start
+(one thread; the update alone 41 ms, 34 ms with `--threads 2` on an idle machine), an evaluation with the
+defaults 18 s; 300 000 steps project to ~4.5 h. Earlier, on an AVX-512 VM, ~31 steps/s and ~2.7 h. The update's
+matrix products alone are 0.76 GFLOP on average (torch's FLOP counter: twin critic forward and backward, both
+targets, the actor every second update), i.e. ≥ 1.06 h per 300k updates at this machine's measured single-core
+matmul rate (~60 GFLOP/s); the rest is per-op overhead of eager torch on graphs of a few vehicles
+(`python -m model_export.bench_networks`). The paper scenario's ~20-vehicle graphs make it 4.9 GFLOP per
+update: ≥ 6.9 h per 300k updates on one core at that rate, ≥ 3.4 h on both.
 """
 
 from __future__ import annotations
@@ -103,12 +107,15 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--eval-jobs", type=int, default=2)
     parser.add_argument("--episode-duration", type=float, default=0.0,
                         help="simulated s per training episode (0: the scenario's own, paper 300, reference 100)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (1 when runs share the machine; 2 for a lone run on 2 cores: a TD3 "
+                             "update measured 41 -> 34 ms)")
     parser.add_argument("--shield", choices=("on", "off"), default="off",
                         help="safety shield while training (off: the policy learns from its own collisions)")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = Path("runs") / args.scenario / f"seed{args.seed}"
-    for name in ("steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs"):
+    for name in ("steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs", "threads"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive")
     if args.start_steps < 0:
@@ -305,9 +312,10 @@ def mean_or_nan(total: float, count: int) -> float:
 
 def train(args: argparse.Namespace) -> RunState:
     harness = resolve_harness(args.harness)
-    # One thread: SUMO and the harness need the other core, and on 2 shared cores torch's thread pool
-    # oversubscribes (an update measured 50× slower with 2 threads than with 1 under load).
-    torch.set_num_threads(1)
+    # One thread by default: SUMO and the harness need a core, and on 2 shared cores torch's thread pool
+    # oversubscribes (an update measured 50× slower with 2 threads than with 1 under load). A lone run on an
+    # otherwise idle 2-core machine gains 1.2× from a second thread (the update is mostly per-op overhead).
+    torch.set_num_threads(args.threads)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     config = TD3Config(batch_size=args.batch_size, start_steps=args.start_steps)

@@ -1,10 +1,19 @@
-//! Inference: the [`Policy`] trait, and the native fixed-size actor (Fig. 2 of the paper) in f32 with
-//! nalgebra, without heap.
+//! Inference: the [`Policy`] trait, and the native fixed-size actor (Fig. 2 of the paper) in f32, without heap.
 //!
 //! The native actor computes exactly the network of `onnx/README.md`, but walks the sparse edge list
 //! instead of the dense `[R, N, N]` adjacency: edges arrive grouped by (target, relation), so each
 //! neighbourhood is averaged once and multiplied once, and empty relations and padding slots cost nothing.
-//! Scratch is two `N × 64` buffers inside the actor (16 KiB at `N = 32`); the weights are borrowed.
+//!
+//! Kernel layout (chosen by `benches/inference.rs`, which times the candidate register blocks and the
+//! instruction sets): every product is a small matrix–matrix product of a weight matrix with [`BLOCK`] = 4
+//! inputs at a time — 4 vehicles, or 4 (target, relation) pairs of one relation — accumulating 16 output rows
+//! per input in registers, so a weight column is loaded once per 4 inputs. The first version multiplied one
+//! pair at a time (a mat-vec), re-reading a 16–24 KB weight matrix per pair: 1.7–1.9× slower at N = 32 in the same (x86-64 baseline)
+//! instruction set. On x86-64 hosts with AVX2, [`NativeActor`] runs the same code compiled for AVX2 (a further
+//! 2.2–2.6×).
+//! The actor holds nothing but its borrowed weights: its scratch, two `N × 64` activation buffers (16 KiB at
+//! `N = 32`) and one block's inputs and outputs (~3 KB), lives on the stack during a call. Held in the actor it
+//! counted twice on the firmware: in `.bss`, and again on the start-up stack where the actor was built.
 
 use nalgebra::{Const, MatrixView, SVector};
 
@@ -30,14 +39,14 @@ type View<'a, const R: usize, const C: usize> = MatrixView<'a, f32, Const<R>, Co
 /// The actor, running on borrowed weights.
 pub struct NativeActor<'w, const N: usize> {
     weights: WeightsView<'w>,
-    encoded: [[f32; HIDDEN]; N],
-    hidden: [[f32; HIDDEN]; N],
+    /// `N` only fixes the output width; the scratch lives on the stack during a call (see the module docs).
+    slots: core::marker::PhantomData<[f32; N]>,
 }
 
 impl<'w, const N: usize> NativeActor<'w, N> {
     /// An actor over `weights`.
     pub fn new(weights: WeightsView<'w>) -> Self {
-        Self { weights, encoded: [[0.0; HIDDEN]; N], hidden: [[0.0; HIDDEN]; N] }
+        Self { weights, slots: core::marker::PhantomData }
     }
 
     fn params(&self) -> &'w [f32; PARAM_COUNT] {
@@ -52,39 +61,10 @@ impl<'w, const N: usize> NativeActor<'w, N> {
     fn vector<const D: usize>(&self, at: usize) -> Vector<D> {
         Vector::<D>::from_column_slice(&self.params()[at..at + D])
     }
-
-    /// `ReLU(W_e g + b_e)` of one edge.
-    fn encode_edge(&self, features: [f32; 2]) -> Vector<EDGE_HIDDEN> {
-        let mut e = self.vector::<EDGE_HIDDEN>(offset::EDGE_B);
-        e.gemv(1.0, &self.matrix::<EDGE_HIDDEN, 2>(offset::EDGE_W), &Vector::<2>::from(features), 1.0);
-        relu(&mut e);
-        e
-    }
 }
 
 fn relu<const D: usize>(v: &mut Vector<D>) {
     v.apply(|x| *x = x.max(0.0));
-}
-
-/// Calls `visit(relation, edges)` for each run of `edges` with one relation (edges of one target, sorted).
-fn for_each_relation(edges: &[Edge], mut visit: impl FnMut(usize, &[Edge])) {
-    let mut start = 0;
-    while start < edges.len() {
-        let relation = edges[start].relation;
-        let mut end = start + 1;
-        while end < edges.len() && edges[end].relation == relation {
-            end += 1;
-        }
-        visit(relation.0 as usize, &edges[start..end]);
-        start = end;
-    }
-}
-
-/// The incoming edges of `target`: a contiguous run of the (target, relation, source)-sorted edge list.
-fn incoming(edges: &[Edge], target: usize) -> &[Edge] {
-    let start = edges.partition_point(|e| (e.target as usize) < target);
-    let end = edges.partition_point(|e| (e.target as usize) <= target);
-    &edges[start..end]
 }
 
 impl<const N: usize, const E: usize> Policy<N, E> for NativeActor<'_, N> {
@@ -145,7 +125,47 @@ impl<const N: usize> NativeActor<'_, N> {
     }
 
     /// The network on `n` nodes whose features `feature(slot)` gives, over `edges` (sorted, endpoints below `n`).
+    ///
+    /// On x86-64 hosts with AVX2 the same code runs compiled for AVX2 (twice the vector width of the x86-64
+    /// baseline, measured 2.1–2.6× faster: README, inference figures); elsewhere as compiled for the target.
     fn run(
+        &mut self,
+        n: usize,
+        feature: impl Fn(usize) -> [f32; NODE_IN],
+        edges: &[Edge],
+        omega: f32,
+        out: &mut [f32; N],
+    ) {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            #[allow(unsafe_code)]
+            // SAFETY: `run_avx2` only requires AVX2, which this CPU has (detected just above).
+            unsafe {
+                self.run_avx2(n, feature, edges, omega, out)
+            };
+            return;
+        }
+        self.run_portable(n, feature, edges, omega, out);
+    }
+
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[target_feature(enable = "avx2")]
+    fn run_avx2(
+        &mut self,
+        n: usize,
+        feature: impl Fn(usize) -> [f32; NODE_IN],
+        edges: &[Edge],
+        omega: f32,
+        out: &mut [f32; N],
+    ) {
+        self.run_portable(n, feature, edges, omega, out);
+    }
+
+    /// [`Self::run`]'s arithmetic. Every product runs through [`block_product`]: [`BLOCK`] vehicles (or
+    /// (target, relation) pairs of one relation) at a time, so each weight matrix is read once per block instead
+    /// of once per vehicle or pair. Inlined into its callers, so that `run_avx2` compiles all of it for AVX2.
+    #[inline(always)]
+    fn run_portable(
         &mut self,
         n: usize,
         feature: impl Fn(usize) -> [f32; NODE_IN],
@@ -155,77 +175,307 @@ impl<const N: usize> NativeActor<'_, N> {
     ) {
         *out = [0.0; N];
         let n = n.min(N);
+        let params = self.params();
+        // Per-vehicle activations: n_i, then h1_i here, h2_i in `encoded` once n_i is done with.
+        let mut encoded = [[0.0f32; HIDDEN]; N];
+        let mut hidden = [[0.0f32; HIDDEN]; N];
 
         // Encoders.
         let node_w = self.matrix::<HIDDEN, NODE_IN>(offset::NODE_W);
-        for slot in 0..n {
+        for (slot, row) in encoded.iter_mut().enumerate().take(n) {
             let mut h = self.vector::<HIDDEN>(offset::NODE_B);
             h.gemv(1.0, &node_w, &Vector::<NODE_IN>::from(feature(slot)), 1.0);
             relu(&mut h);
-            self.encoded[slot].copy_from_slice(h.as_slice());
+            row.copy_from_slice(h.as_slice());
         }
         let mut o = self.vector::<HIDDEN>(offset::OMEGA_B);
         o.gemv(1.0, &self.matrix::<HIDDEN, 2>(offset::OMEGA_W), &Vector::<2>::new(omega, 1.0 - omega), 1.0);
         relu(&mut o);
         // The ω half of the head is the same for every vehicle: compute it once.
-        let head_w = self.params();
-        let head_h = View::<HIDDEN, HIDDEN>::from_slice(&head_w[offset::HEAD_W..offset::HEAD_W + HIDDEN * HIDDEN]);
-        let head_o = View::<HIDDEN, HIDDEN>::from_slice(
-            &head_w[offset::HEAD_W + HIDDEN * HIDDEN..offset::HEAD_W + 2 * HIDDEN * HIDDEN],
-        );
+        let head_o = View::<HIDDEN, HIDDEN>::from_slice(&params[offset::HEAD_W + HIDDEN * HIDDEN..][..HIDDEN * HIDDEN]);
         let mut head_bias = self.vector::<HIDDEN>(offset::HEAD_B);
         head_bias.gemv(1.0, &head_o, &o, 1.0);
+        let head_bias: [f32; HIDDEN] = head_bias.into();
 
-        // RGCN⁺: h1_i = ReLU(W_0 n_i + Σ_r W1_r [mean_r n_j ‖ mean_r ẽ_ji] + b_1).
-        let self_w = self.matrix::<HIDDEN, HIDDEN>(offset::CONV1_SELF);
+        // Where each target's incoming edges start (edges are sorted by target, then relation).
+        let mut cursor = [0usize; N];
+        let mut end = [0usize; N];
+        let mut at = 0;
         for target in 0..n {
-            let mut acc = self.vector::<HIDDEN>(offset::CONV1_B);
-            acc.gemv(1.0, &self_w, &Vector::<HIDDEN>::from_column_slice(&self.encoded[target]), 1.0);
-            for_each_relation(incoming(edges, target), |r, run| {
-                let mut message = Vector::<CONV1_IN>::zeros();
-                for e in run {
-                    let n = &self.encoded[e.source as usize];
-                    for (m, x) in message.iter_mut().zip(n.iter()) {
-                        *m += x;
-                    }
-                    let ee = self.encode_edge(e.features);
-                    for (m, x) in message.iter_mut().skip(HIDDEN).zip(ee.iter()) {
-                        *m += x;
-                    }
-                }
-                let w = self.matrix::<HIDDEN, CONV1_IN>(offset::CONV1_REL + r * HIDDEN * CONV1_IN);
-                acc.gemv(1.0 / run.len() as f32, &w, &message, 1.0);
-            });
-            relu(&mut acc);
-            self.hidden[target].copy_from_slice(acc.as_slice());
+            cursor[target] = at;
+            while at < edges.len() && edges[at].target as usize == target {
+                at += 1;
+            }
+            end[target] = at;
         }
 
-        // RGCN, FF and decoder per vehicle: h2_i = ReLU(W_root h1_i + Σ_r W2_r mean_r h1_j + b_2).
-        let root_w = self.matrix::<HIDDEN, HIDDEN>(offset::CONV2_ROOT);
-        let decoder = self.vector::<HIDDEN>(offset::DEC_W);
-        let decoder_bias = self.params()[offset::DEC_B];
+        // RGCN⁺: h1_i = ReLU(W_0 n_i + Σ_r W1_r [mean_r n_j ‖ mean_r ẽ_ji] + b_1), accumulated in `hidden`.
+        let conv1_b = column(params, offset::CONV1_B);
+        node_products(columns(params, offset::CONV1_SELF), &encoded, &mut hidden, n, conv1_b);
+        let edge_w = columns(params, offset::EDGE_W);
+        let edge_b = column(params, offset::EDGE_B);
+        let layer1 = LayerInputs { rows: &encoded, edge_w, edge_b, params };
+        for_each_pair_block::<N, CONV1_IN>(edges, n, &mut cursor, &end, &layer1, &mut hidden);
+        for h in hidden.iter_mut().take(n) {
+            h.iter_mut().for_each(|x| *x = x.max(0.0));
+        }
+
+        // RGCN: h2_i = ReLU(W_root h1_i + Σ_r W2_r mean_r h1_j + b_2), accumulated in `encoded` (n_i is done).
+        for (target, c) in cursor.iter_mut().enumerate().take(n) {
+            *c = if target == 0 { 0 } else { end[target - 1] };
+        }
+        let conv2_b = column(params, offset::CONV2_B);
+        node_products(columns(params, offset::CONV2_ROOT), &hidden, &mut encoded, n, conv2_b);
+        let layer2 = LayerInputs { rows: &hidden, edge_w, edge_b, params };
+        for_each_pair_block::<N, HIDDEN>(edges, n, &mut cursor, &end, &layer2, &mut encoded);
+        for h in encoded.iter_mut().take(n) {
+            h.iter_mut().for_each(|x| *x = x.max(0.0));
+        }
+
+        // FF head and decoder: a_i = mid + half · tanh(w_d · ReLU(W_h h2_i + W_o o + b_h) + b_d).
+        let head_h = columns(params, offset::HEAD_W);
+        let decoder: &[f32; HIDDEN] = column(params, offset::DEC_W);
+        let decoder_bias = params[offset::DEC_B];
         let (a_min, a_max) = (self.weights.a_min, self.weights.a_max);
         let (mid, half) = ((a_max + a_min) * 0.5, (a_max - a_min) * 0.5);
-        for (target, slot_out) in out.iter_mut().enumerate().take(n) {
-            let mut acc = self.vector::<HIDDEN>(offset::CONV2_B);
-            acc.gemv(1.0, &root_w, &Vector::<HIDDEN>::from_column_slice(&self.hidden[target]), 1.0);
-            for_each_relation(incoming(edges, target), |r, run| {
-                let mut message = Vector::<HIDDEN>::zeros();
-                for e in run {
-                    for (m, x) in message.iter_mut().zip(self.hidden[e.source as usize].iter()) {
-                        *m += x;
-                    }
-                }
-                let w = self.matrix::<HIDDEN, HIDDEN>(offset::CONV2_REL + r * HIDDEN * HIDDEN);
-                acc.gemv(1.0 / run.len() as f32, &w, &message, 1.0);
-            });
-            relu(&mut acc);
-            let mut z = head_bias;
-            z.gemv(1.0, &head_h, &acc, 1.0);
-            relu(&mut z);
-            let y = decoder.dot(&z) + decoder_bias;
-            *slot_out = mid + half * libm::tanhf(y);
+        for (block, outs) in encoded[..n].chunks(BLOCK).zip(out.chunks_mut(BLOCK)) {
+            let mut x = [[0.0f32; HIDDEN]; BLOCK];
+            x[..block.len()].copy_from_slice(block);
+            let mut z = [head_bias; BLOCK];
+            block_product(head_h, &x, &mut z, block.len());
+            for (slot_out, z) in outs.iter_mut().zip(&z).take(block.len()) {
+                let y = z.iter().zip(decoder).map(|(z, w)| z.max(0.0) * w).sum::<f32>() + decoder_bias;
+                *slot_out = mid + half * libm::tanhf(y);
+            }
         }
+    }
+}
+
+/// Vehicles (or pairs) one [`block_product`] call handles: each weight column is loaded once per block.
+/// Chosen by `benches/inference.rs` (groups `inference_*`), with [`STRIP`].
+const BLOCK: usize = 4;
+/// Output rows the kernel accumulates at a time per vehicle: [`BLOCK`] × `STRIP` partial sums stay in registers
+/// (8 of AVX2's 16, 16 of NEON's 32 vector registers).
+const STRIP: usize = 16;
+const _: () = assert!(HIDDEN.is_multiple_of(STRIP));
+
+/// `y[j] += W x[j]` for the `B` inputs `x[j]`, `S` output rows at a time; `w` is `W`'s columns (column-major
+/// `HIDDEN × K`).
+#[inline(always)]
+fn product<const K: usize, const B: usize, const S: usize>(
+    w: &[[f32; HIDDEN]; K],
+    x: &[&[f32; K]; B],
+    y: &mut [&mut [f32; HIDDEN]; B],
+) {
+    for strip in 0..HIDDEN / S {
+        let rows = strip * S..(strip + 1) * S;
+        let mut acc = [[0.0f32; S]; B];
+        for (k, column) in w.iter().enumerate() {
+            let column = &column[rows.clone()];
+            for (acc, x) in acc.iter_mut().zip(x) {
+                let s = x[k];
+                for (a, w) in acc.iter_mut().zip(column) {
+                    *a += s * w;
+                }
+            }
+        }
+        for (y, acc) in y.iter_mut().zip(&acc) {
+            add(&mut y[rows.clone()], acc);
+        }
+    }
+}
+
+/// `y[j] += W x[j]` for the first `count` (≤ [`BLOCK`]) of `x`: a full block at once, a partial one input by
+/// input (a block's kernel would do the padding's work too).
+#[inline(always)]
+fn block_product<const K: usize>(
+    w: &[[f32; HIDDEN]; K],
+    x: &[[f32; K]; BLOCK],
+    y: &mut [[f32; HIDDEN]; BLOCK],
+    count: usize,
+) {
+    if count == BLOCK {
+        let [y0, y1, y2, y3] = y;
+        product::<K, BLOCK, STRIP>(w, &[&x[0], &x[1], &x[2], &x[3]], &mut [y0, y1, y2, y3]);
+    } else {
+        for (x, y) in x.iter().zip(y.iter_mut()).take(count) {
+            product::<K, 1, HIDDEN>(w, &[x], &mut [y]);
+        }
+    }
+}
+
+const _: () = assert!(BLOCK == 4, "block_product spells out a block of 4");
+
+/// `y_i = W x_i + b` for the first `n` rows, [`BLOCK`] rows at a time.
+#[inline(always)]
+fn node_products<const N: usize>(
+    w: &[[f32; HIDDEN]; HIDDEN],
+    x: &[[f32; HIDDEN]; N],
+    y: &mut [[f32; HIDDEN]; N],
+    n: usize,
+    bias: &[f32; HIDDEN],
+) {
+    for (x_block, y_block) in x[..n].chunks(BLOCK).zip(y[..n].chunks_mut(BLOCK)) {
+        let mut xs = [[0.0f32; HIDDEN]; BLOCK];
+        xs[..x_block.len()].copy_from_slice(x_block);
+        let mut ys = [*bias; BLOCK];
+        block_product(w, &xs, &mut ys, x_block.len());
+        y_block.copy_from_slice(&ys[..y_block.len()]);
+    }
+}
+
+/// What a layer's messages are made of: the source rows (`n_j` for layer 1, `h1_j` for layer 2), the edge
+/// encoder (layer 1 embeds each edge here: every edge is in exactly one pair) and the parameters. The layer is
+/// chosen by the message width `K` ([`Accumulate`]). Plain structs and traits rather than closures, so that all
+/// of it is inlined, and compiled for AVX2, in `run_avx2`.
+struct LayerInputs<'a, const N: usize> {
+    rows: &'a [[f32; HIDDEN]; N],
+    edge_w: &'a [[f32; EDGE_HIDDEN]; 2],
+    edge_b: &'a [f32; EDGE_HIDDEN],
+    params: &'a [f32; PARAM_COUNT],
+}
+
+/// One edge's message for a layer with messages of width `K`.
+trait Accumulate<const K: usize> {
+    /// Offset of relation 0's `HIDDEN × K` weights; relation r's follow at `r · HIDDEN · K`.
+    const RELATION_WEIGHTS: usize;
+
+    /// Adds edge `e`'s message to `sum`.
+    fn accumulate(&self, e: &Edge, sum: &mut [f32; K]);
+}
+
+/// Layer 1 (RGCN⁺): `[n_j ‖ ẽ_ji]`.
+impl<const N: usize> Accumulate<CONV1_IN> for LayerInputs<'_, N> {
+    const RELATION_WEIGHTS: usize = offset::CONV1_REL;
+
+    #[inline(always)]
+    fn accumulate(&self, e: &Edge, sum: &mut [f32; CONV1_IN]) {
+        let (node, edge) = sum.split_at_mut(HIDDEN);
+        add(node, &self.rows[e.source as usize]);
+        add(edge, &encode_edge(self.edge_w, self.edge_b, e.features));
+    }
+}
+
+/// Layer 2 (RGCN): `h1_j`.
+impl<const N: usize> Accumulate<HIDDEN> for LayerInputs<'_, N> {
+    const RELATION_WEIGHTS: usize = offset::CONV2_REL;
+
+    #[inline(always)]
+    fn accumulate(&self, e: &Edge, sum: &mut [f32; HIDDEN]) {
+        add(sum, &self.rows[e.source as usize]);
+    }
+}
+
+impl<const N: usize> LayerInputs<'_, N> {
+    /// `(W_r's columns, mean message)` of one (target, relation) pair with incoming edges `run`.
+    #[inline(always)]
+    fn message<const K: usize>(&self, relation: usize, run: &[Edge]) -> (&[[f32; HIDDEN]; K], [f32; K])
+    where
+        Self: Accumulate<K>,
+    {
+        let mut message = [0.0f32; K];
+        for e in run {
+            self.accumulate(e, &mut message);
+        }
+        scale(&mut message, 1.0 / run.len() as f32);
+        (columns(self.params, <Self as Accumulate<K>>::RELATION_WEIGHTS + relation * HIDDEN * K), message)
+    }
+}
+
+/// `acc[targets[j]] += W x[j]` for the first `count` inputs of a block.
+#[inline(always)]
+fn add_products<const N: usize, const K: usize>(
+    w: &[[f32; HIDDEN]; K],
+    x: &[[f32; K]; BLOCK],
+    targets: &[usize; BLOCK],
+    count: usize,
+    acc: &mut [[f32; HIDDEN]; N],
+) {
+    let mut ys = [[0.0f32; HIDDEN]; BLOCK];
+    block_product(w, x, &mut ys, count);
+    for (&target, y) in targets.iter().zip(&ys).take(count) {
+        add(&mut acc[target], y);
+    }
+}
+
+/// For each relation, the non-empty (target, relation) pairs in blocks of [`BLOCK`]: `acc[target] += W_r ·
+/// message` with what `messages` gives. `cursor[t]..end[t]` are target t's incoming edges, sorted by relation;
+/// the cursors advance past each relation.
+#[inline(always)]
+fn for_each_pair_block<const N: usize, const K: usize>(
+    edges: &[Edge],
+    n: usize,
+    cursor: &mut [usize; N],
+    end: &[usize; N],
+    messages: &LayerInputs<'_, N>,
+    acc: &mut [[f32; HIDDEN]; N],
+) where
+    for<'a> LayerInputs<'a, N>: Accumulate<K>,
+{
+    for relation in 0..RELATIONS {
+        let mut targets = [0usize; BLOCK];
+        let mut inputs = [[0.0f32; K]; BLOCK];
+        let mut count = 0;
+        let mut weights = None;
+        for target in 0..n {
+            let (start, stop) = (cursor[target], end[target]);
+            let mut at = start;
+            while at < stop && edges[at].relation.0 as usize == relation {
+                at += 1;
+            }
+            cursor[target] = at;
+            if at == start {
+                continue;
+            }
+            let (w, m) = messages.message::<K>(relation, &edges[start..at]);
+            weights = Some(w);
+            targets[count] = target;
+            inputs[count] = m;
+            count += 1;
+            if count == BLOCK {
+                add_products(w, &inputs, &targets, count, acc);
+                count = 0;
+            }
+        }
+        if let (Some(w), true) = (weights, count > 0) {
+            add_products(w, &inputs, &targets, count, acc);
+        }
+    }
+}
+
+/// `ReLU(W_e g + b_e)` of one edge.
+#[inline(always)]
+fn encode_edge(w: &[[f32; EDGE_HIDDEN]; 2], b: &[f32; EDGE_HIDDEN], features: [f32; 2]) -> [f32; EDGE_HIDDEN] {
+    core::array::from_fn(|i| (b[i] + w[0][i] * features[0] + w[1][i] * features[1]).max(0.0))
+}
+
+#[inline(always)]
+fn add(acc: &mut [f32], x: &[f32]) {
+    for (a, x) in acc.iter_mut().zip(x) {
+        *a += x;
+    }
+}
+
+#[inline(always)]
+fn scale(v: &mut [f32], by: f32) {
+    v.iter_mut().for_each(|x| *x *= by);
+}
+
+/// The `K` columns of a column-major `R × K` matrix at `at` (in range: offsets come from the layout table).
+#[inline(always)]
+fn columns<const R: usize, const K: usize>(params: &[f32; PARAM_COUNT], at: usize) -> &[[f32; R]; K] {
+    match params[at..at + R * K].as_chunks::<R>().0.try_into() {
+        Ok(columns) => columns,
+        Err(_) => unreachable!("R × K parameters make K columns"),
+    }
+}
+
+/// The vector of `R` parameters at `at`.
+#[inline(always)]
+fn column<const R: usize>(params: &[f32; PARAM_COUNT], at: usize) -> &[f32; R] {
+    match params[at..at + R].try_into() {
+        Ok(column) => column,
+        Err(_) => unreachable!("a slice of R parameters"),
     }
 }
 
@@ -301,6 +551,43 @@ mod tests {
         assert!(g.edges().is_empty());
         actor.infer(&g, &mut b).unwrap();
         assert_eq!(a[0], b[0]);
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_same_bits() {
+        // `infer` may take the AVX2 build of the kernel; the portable build (what ARM targets run) must give
+        // bit-for-bit the same outputs: same operations in the same order, only wider registers.
+        let w = weights();
+        let map = IntersectionMap::paper();
+        let paths = crate::map::paper_paths();
+        let vehicles: Vec<Vehicle> = (0..30)
+            .map(|i| {
+                let path = (i * 5 % 12) as u8;
+                let s = 112.0 - (i / 12) as f32 * 18.0 - (i % 3) as f32 * 4.0;
+                let (xy, h) = paths[path as usize].pose_at(s);
+                let p = if i % 3 == 0 { Powertrain::Electric } else { Powertrain::Petrol };
+                Vehicle {
+                    id: i,
+                    path,
+                    s_m: s,
+                    xy_m: xy,
+                    heading_rad: h,
+                    speed_mps: 9.0,
+                    accel_mps2: 0.3,
+                    powertrain: p,
+                }
+            })
+            .collect();
+        let mut g: Graph<32, 992> = Graph::new();
+        g.build(&map, &vehicles, 0.3).unwrap();
+        assert!(g.edges().len() > 60, "a dense enough scene: {} edges", g.edges().len());
+        let mut actor = std::boxed::Box::new(NativeActor::<32>::new(w.view()));
+        let (mut dispatched, mut portable) = ([0.0; 32], [0.0; 32]);
+        actor.infer(&g, &mut dispatched).unwrap();
+        let nodes = g.nodes();
+        actor.run_portable(nodes.len(), |slot| nodes[slot].features, g.edges(), g.omega(), &mut portable);
+        assert_eq!(dispatched.map(f32::to_bits), portable.map(f32::to_bits));
+        assert!(dispatched[..nodes.len()].iter().all(|a| a.is_finite() && *a != 0.0));
     }
 
     #[test]

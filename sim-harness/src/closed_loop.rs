@@ -65,6 +65,9 @@ pub struct StepRecord {
     pub vehicles: usize,
     /// Vehicles the RSU advised an acceleration.
     pub advised: usize,
+    /// Wall time of the RSU's decision for this step (graph, inference, shield, advisories), µs: a
+    /// measurement of this machine, not a result of the simulation.
+    pub decision_us: f64,
     /// Mean speed, m/s.
     pub mean_speed_mps: f64,
     /// CO₂ of petrol vehicles emitted in this step, mg.
@@ -305,6 +308,7 @@ struct Advanced {
 struct Decided {
     advised: usize,
     local_planning: usize,
+    wall_us: f64,
 }
 
 /// The loop's state between steps: SUMO, the RSU and the bookkeeping of vehicles and trips.
@@ -535,6 +539,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         Ok(Decided {
             advised: observed.advised + acted.advised,
             local_planning: observed.local_planning + acted.local_planning,
+            wall_us: observed.wall_us + acted.wall_us,
         })
     }
 
@@ -556,6 +561,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     }
 
     fn apply(&mut self, phase: Phase) -> Result<Decided, String> {
+        let started = std::time::Instant::now();
         let mut decided = Decided::default();
         let (by_number, batch, lane_of) = (&self.by_number, &mut self.batch, &self.lane_of);
         let records = self.recent.back_mut().ok_or("no decision open")?;
@@ -593,6 +599,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             Phase::Observe => self.rsu.observe(self.now_ms, to_commands)?,
             Phase::Act => self.rsu.act(self.now_ms, to_commands)?,
         };
+        decided.wall_us = started.elapsed().as_secs_f64() * 1e6;
         Ok(decided)
     }
 
@@ -601,6 +608,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             time_s: step.time_s,
             vehicles: step.vehicles,
             advised: decided.advised,
+            decision_us: decided.wall_us,
             mean_speed_mps: step.mean_speed_mps,
             petrol_co2_mg: step.petrol_co2_mg,
             petrol_vehicles: step.petrol_vehicles,
@@ -836,6 +844,7 @@ impl<'s> Env<'s> {
             Ok(acted) => Decided {
                 advised: self.pending.advised + acted.advised,
                 local_planning: self.pending.local_planning + acted.local_planning,
+                wall_us: self.pending.wall_us + acted.wall_us,
             },
             Err(e) => {
                 self.end();

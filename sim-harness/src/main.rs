@@ -840,10 +840,12 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         )
     });
     write("trips.csv", trips)?;
-    let steps_header = "time_s,vehicles,advised,mean_speed_mps,petrol_co2_mg,collisions,r_eff,r_env,r_saf,r_omega";
+    // decision_us last: it is this machine's timing, every other column is the simulation's.
+    let steps_header =
+        "time_s,vehicles,advised,mean_speed_mps,petrol_co2_mg,collisions,r_eff,r_env,r_saf,r_omega,decision_us";
     let steps = csv(steps_header, &r.step_records, |s| {
         format!(
-            "{:.1},{},{},{:.4},{:.2},{},{:.6},{:.6},{},{:.6}",
+            "{:.1},{},{},{:.4},{:.2},{},{:.6},{:.6},{},{:.6},{:.1}",
             s.time_s,
             s.vehicles,
             s.advised,
@@ -853,7 +855,8 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
             s.reward.efficiency,
             s.reward.environment,
             s.reward.safety,
-            s.reward_omega
+            s.reward_omega,
+            s.decision_us
         )
     });
     write("steps.csv", steps)?;
