@@ -229,6 +229,11 @@ struct Tracked {
     key: Key,
     /// Sequence number of the vehicle's last report.
     sequence: u64,
+    /// The speed mode last sent to SUMO, and whether a `setSpeed` holds the vehicle's speed. Both persist in
+    /// SUMO until changed, so each is sent only when it changes (one `setSpeed` per advised vehicle per step,
+    /// nothing for a vehicle that stays with local planning), not every step.
+    speed_mode: i32,
+    speed_held: bool,
 }
 
 /// The run's key set: derived from the experiment seed, so a run is reproducible and no key is stored.
@@ -435,7 +440,15 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         for id in &step.departed {
             if let Some(planned) = self.prepared.plan.get(id) {
                 let key = self.keys.vehicle_key(self.next_id);
-                let t = Tracked { planned: planned.clone(), numeric_id: self.next_id, co2_mg: 0.0, key, sequence: 0 };
+                let t = Tracked {
+                    planned: planned.clone(),
+                    numeric_id: self.next_id,
+                    co2_mg: 0.0,
+                    key,
+                    sequence: 0,
+                    speed_mode: SPEED_MODE_ALL_CHECKS_OFF,
+                    speed_held: false,
+                };
                 self.tracked.insert(id.clone(), t);
                 self.next_id += 1;
                 self.departed += 1;
@@ -563,7 +576,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     fn apply(&mut self, phase: Phase) -> Result<Decided, String> {
         let started = std::time::Instant::now();
         let mut decided = Decided::default();
-        let (by_number, batch, lane_of) = (&self.by_number, &mut self.batch, &self.lane_of);
+        let (by_number, batch, lane_of, tracked) = (&self.by_number, &mut self.batch, &self.lane_of, &mut self.tracked);
         let records = self.recent.back_mut().ok_or("no decision open")?;
         let time_s = self.time_s;
         let to_commands = |advisory: &rsu_runtime::message::Advisory| {
@@ -582,15 +595,28 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 accel_mps2,
                 local_planning,
             });
+            let Some(control) = tracked.get_mut(id) else { return Ok(()) };
+            let mode = match advisory.kind {
+                AdvisoryKind::Accelerate { .. } => SPEED_MODE_ALL_CHECKS_OFF,
+                AdvisoryKind::UseLocalPlanning(_) => SPEED_MODE_DEFAULT,
+            };
+            if control.speed_mode != mode {
+                batch.set_speed_mode(id, mode);
+                control.speed_mode = mode;
+            }
             match advisory.kind {
                 AdvisoryKind::Accelerate { accel_mps2, .. } => {
                     decided.advised += 1;
                     let target = (speed + f64::from(accel_mps2) * DT_S).max(0.0);
-                    batch.set_speed_mode(id, SPEED_MODE_ALL_CHECKS_OFF).set_speed(id, target);
+                    batch.set_speed(id, target);
+                    control.speed_held = true;
                 }
                 AdvisoryKind::UseLocalPlanning(_) => {
                     decided.local_planning += 1;
-                    batch.set_speed_mode(id, SPEED_MODE_DEFAULT).release_speed(id);
+                    if control.speed_held {
+                        batch.release_speed(id);
+                        control.speed_held = false;
+                    }
                 }
             }
             Ok::<(), String>(())
