@@ -8,9 +8,9 @@
 //! instruction sets): every product is a small matrix–matrix product of a weight matrix with [`BLOCK`] = 4
 //! inputs at a time — 4 vehicles, or 4 (target, relation) pairs of one relation — accumulating 16 output rows
 //! per input in registers, so a weight column is loaded once per 4 inputs. The first version multiplied one
-//! pair at a time (a mat-vec), re-reading a 16–24 KB weight matrix per pair: 1.7–1.9× slower at N = 32 in the same (x86-64 baseline)
-//! instruction set. On x86-64 hosts with AVX2, [`NativeActor`] runs the same code compiled for AVX2 (a further
-//! 2.2–2.6×).
+//! pair at a time (a mat-vec), re-reading a 16–24 KB weight matrix per pair: 1.7–1.9× slower at N = 32 in
+//! the same (x86-64 baseline) instruction set. On x86-64 hosts with AVX2, [`NativeActor`] runs the same code
+//! compiled for AVX2 (a further 2.1–2.6×).
 //! The actor holds nothing but its borrowed weights: its scratch, two `N × 64` activation buffers (16 KiB at
 //! `N = 32`) and one block's inputs and outputs (~3 KB), lives on the stack during a call. Held in the actor it
 //! counted twice on the firmware: in `.bss`, and again on the start-up stack where the actor was built.
@@ -128,14 +128,7 @@ impl<const N: usize> NativeActor<'_, N> {
     ///
     /// On x86-64 hosts with AVX2 the same code runs compiled for AVX2 (twice the vector width of the x86-64
     /// baseline, measured 2.1–2.6× faster: README, inference figures); elsewhere as compiled for the target.
-    fn run(
-        &mut self,
-        n: usize,
-        feature: impl Fn(usize) -> [f32; NODE_IN],
-        edges: &[Edge],
-        omega: f32,
-        out: &mut [f32; N],
-    ) {
+    fn run(&self, n: usize, feature: impl Fn(usize) -> [f32; NODE_IN], edges: &[Edge], omega: f32, out: &mut [f32; N]) {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if std::arch::is_x86_feature_detected!("avx2") {
             #[allow(unsafe_code)]
@@ -151,7 +144,7 @@ impl<const N: usize> NativeActor<'_, N> {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     #[target_feature(enable = "avx2")]
     fn run_avx2(
-        &mut self,
+        &self,
         n: usize,
         feature: impl Fn(usize) -> [f32; NODE_IN],
         edges: &[Edge],
@@ -166,7 +159,7 @@ impl<const N: usize> NativeActor<'_, N> {
     /// of once per vehicle or pair. Inlined into its callers, so that `run_avx2` compiles all of it for AVX2.
     #[inline(always)]
     fn run_portable(
-        &mut self,
+        &self,
         n: usize,
         feature: impl Fn(usize) -> [f32; NODE_IN],
         edges: &[Edge],
@@ -197,12 +190,12 @@ impl<const N: usize> NativeActor<'_, N> {
         head_bias.gemv(1.0, &head_o, &o, 1.0);
         let head_bias: [f32; HIDDEN] = head_bias.into();
 
-        // Where each target's incoming edges start (edges are sorted by target, then relation).
-        let mut cursor = [0usize; N];
+        // Where each target's incoming edges start and end (edges are sorted by target, then relation).
+        let mut start = [0usize; N];
         let mut end = [0usize; N];
         let mut at = 0;
         for target in 0..n {
-            cursor[target] = at;
+            start[target] = at;
             while at < edges.len() && edges[at].target as usize == target {
                 at += 1;
             }
@@ -215,15 +208,14 @@ impl<const N: usize> NativeActor<'_, N> {
         let edge_w = columns(params, offset::EDGE_W);
         let edge_b = column(params, offset::EDGE_B);
         let layer1 = LayerInputs { rows: &encoded, edge_w, edge_b, params };
+        let mut cursor = start;
         for_each_pair_block::<N, CONV1_IN>(edges, n, &mut cursor, &end, &layer1, &mut hidden);
         for h in hidden.iter_mut().take(n) {
             h.iter_mut().for_each(|x| *x = x.max(0.0));
         }
 
         // RGCN: h2_i = ReLU(W_root h1_i + Σ_r W2_r mean_r h1_j + b_2), accumulated in `encoded` (n_i is done).
-        for (target, c) in cursor.iter_mut().enumerate().take(n) {
-            *c = if target == 0 { 0 } else { end[target - 1] };
-        }
+        let mut cursor = start;
         let conv2_b = column(params, offset::CONV2_B);
         node_products(columns(params, offset::CONV2_ROOT), &hidden, &mut encoded, n, conv2_b);
         let layer2 = LayerInputs { rows: &hidden, edge_w, edge_b, params };
@@ -238,15 +230,11 @@ impl<const N: usize> NativeActor<'_, N> {
         let decoder_bias = params[offset::DEC_B];
         let (a_min, a_max) = (self.weights.a_min, self.weights.a_max);
         let (mid, half) = ((a_max + a_min) * 0.5, (a_max - a_min) * 0.5);
-        for (block, outs) in encoded[..n].chunks(BLOCK).zip(out.chunks_mut(BLOCK)) {
-            let mut x = [[0.0f32; HIDDEN]; BLOCK];
-            x[..block.len()].copy_from_slice(block);
-            let mut z = [head_bias; BLOCK];
-            block_product(head_h, &x, &mut z, block.len());
-            for (slot_out, z) in outs.iter_mut().zip(&z).take(block.len()) {
-                let y = z.iter().zip(decoder).map(|(z, w)| z.max(0.0) * w).sum::<f32>() + decoder_bias;
-                *slot_out = mid + half * libm::tanhf(y);
-            }
+        // z_i before its ReLU, in `hidden` (h1 is done with).
+        node_products(head_h, &encoded, &mut hidden, n, &head_bias);
+        for (slot_out, z) in out.iter_mut().zip(&hidden).take(n) {
+            let y = z.iter().zip(decoder).map(|(z, w)| z.max(0.0) * w).sum::<f32>() + decoder_bias;
+            *slot_out = mid + half * libm::tanhf(y);
         }
     }
 }
