@@ -4,7 +4,7 @@
 #      no_std build must never pull in std;
 #   2. the firmware image (firmware/, STM32H743-like, weights in flash): fmt and clippy, release
 #      build, section sizes at opt-level 3 and "s", and, where qemu-system-arm is installed, a run under
-#      QEMU's mps2-an500 (Cortex-M7) that reports the stack high-water mark;
+#      QEMU's mps2-an500 (Cortex-M7) that reports the stack high-water mark and fails above the 64 KiB RAM budget;
 #   3. rsu-runtime for aarch64-unknown-linux-gnu: release build, and its tests under qemu-user
 #      (linker and runner in .cargo/config.toml);
 #   4. with FULL=1 only: the sim-harness release binary for aarch64 (pulls in tract: ~8 min cold).
@@ -87,7 +87,22 @@ done
 if command -v qemu-system-arm >/dev/null; then
   echo "-- under qemu-system-arm -machine mps2-an500 (Cortex-M7): ticks, RAM and stack high-water"
   # Its own profile directory, so the hardware image above stays where it is.
-  timed "firmware run under QEMU" timeout 300 cargo run --profile qemu --features qemu
+  qemu_log=$(mktemp)
+  timed "firmware run under QEMU" bash -c "set -o pipefail; timeout 300 cargo run --profile qemu --features qemu 2>&1 | tee $qemu_log"
+  # Issue 6's RAM budget at N_MAX = 32: static RAM plus the deepest stack (start-up or loop) under 64 KiB.
+  static_ram=$(sed -nE 's/^ram: .*static ([0-9]+) B.*/\1/p' "$qemu_log")
+  read -r stack_init stack_loop < <(sed -nE 's/^stack: high-water ([0-9]+) B in start-up \+ init, ([0-9]+) B in the loop.*/\1 \2/p' "$qemu_log")
+  rm -f "$qemu_log"
+  if [[ -z $static_ram || -z $stack_loop ]]; then
+    echo "cross.sh: the QEMU run printed no RAM / stack report" >&2
+    exit 1
+  fi
+  worst=$((static_ram + (stack_init > stack_loop ? stack_init : stack_loop)))
+  echo "  RAM at the worst moment: $worst B (static $static_ram + stack max($stack_init, $stack_loop)); budget 65536 B"
+  if ((worst > 65536)); then
+    echo "cross.sh: the firmware needs $worst B of RAM at its worst moment, over the 64 KiB budget" >&2
+    exit 1
+  fi
 else
   echo "-- qemu-system-arm not installed: skipping the QEMU run (stack high-water mark)"
 fi

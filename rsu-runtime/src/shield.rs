@@ -144,17 +144,9 @@ struct Advice {
     next_s_m: f32,
 }
 
-/// The shield, with its prediction scratch and its memory of the last advice for `N` vehicles.
+/// The shield, with its memory of the last advice for `N` vehicles.
 pub struct Shield<const N: usize> {
     config: ShieldConfig,
-    /// The advised trajectory of each decided vehicle; before that, its reserve.
-    chosen: [Trajectory; N],
-    /// Braking at `fallback_decel`: a new vehicle's reserve, a local planner's slowest.
-    brake: [Trajectory; N],
-    /// Accelerating at `fallback_accel`: a local planner's fastest.
-    surge: [Trajectory; N],
-    /// The acceleration of each slot's reserve.
-    reserve: [f32; N],
     /// The advice of the last check, `remembered` entries.
     last: [Advice; N],
     remembered: usize,
@@ -164,6 +156,41 @@ pub struct Shield<const N: usize> {
     held: usize,
     /// Vehicles the last check advised an option that stays safe `GRACE_STEPS` but not the whole horizon.
     deferred: usize,
+}
+
+/// One check's predictions for `N` slots: scratch of a single [`Shield::check`], rebuilt from the graph by
+/// each, so it lives on that call's stack (11.7 KiB at `N = 32`) rather than in the shield. The actor's
+/// activations are gone by the time the shield runs, so the two take turns with one stretch of stack
+/// instead of adding up in static RAM.
+struct Predictions<const N: usize> {
+    /// The advised trajectory of each decided vehicle; before that, its reserve.
+    chosen: [Trajectory; N],
+    /// Braking at `fallback_decel`: a new vehicle's reserve, a local planner's slowest.
+    brake: [Trajectory; N],
+    /// Accelerating at `fallback_accel`: a local planner's fastest.
+    surge: [Trajectory; N],
+    /// The acceleration of each slot's reserve.
+    reserve: [f32; N],
+}
+
+impl<const N: usize> Predictions<N> {
+    const fn new() -> Self {
+        Self {
+            chosen: [[0.0; HORIZON_STEPS + 1]; N],
+            brake: [[0.0; HORIZON_STEPS + 1]; N],
+            surge: [[0.0; HORIZON_STEPS + 1]; N],
+            reserve: [0.0; N],
+        }
+    }
+
+    /// What the shield assumes of a slot at `stage`.
+    fn motion(&self, slot: usize, stage: Stage) -> Motion<'_> {
+        match stage {
+            // `chosen` holds the advice once decided and the reserve before.
+            Stage::Advised | Stage::Undecided => (&self.chosen[slot], &self.chosen[slot]),
+            Stage::Local => (&self.brake[slot], &self.surge[slot]),
+        }
+    }
 }
 
 /// How far the shield has got with one slot.
@@ -182,10 +209,6 @@ impl<const N: usize> Shield<N> {
     pub fn new(config: ShieldConfig) -> Self {
         Self {
             config,
-            chosen: [[0.0; HORIZON_STEPS + 1]; N],
-            brake: [[0.0; HORIZON_STEPS + 1]; N],
-            surge: [[0.0; HORIZON_STEPS + 1]; N],
-            reserve: [0.0; N],
             last: [Advice { id: 0, path: 0, accel_mps2: 0.0, next_s_m: 0.0 }; N],
             remembered: 0,
             substituted: 0,
@@ -296,6 +319,9 @@ impl<const N: usize> Shield<N> {
 
     /// Checks `proposed` accelerations for the vehicles of `graph`, writing one verdict per node slot: the
     /// proposal, a safe alternative, or local planning (see the module docs).
+    // Never inlined: its frame holds the predictions (11.7 KiB at N = 32); inlined into a caller's frame, that
+    // space would stay reserved while the actor runs below it instead of taking turns with the actor's.
+    #[inline(never)]
     pub fn check<const E: usize>(
         &mut self,
         map: &IntersectionMap,
@@ -307,6 +333,7 @@ impl<const N: usize> Shield<N> {
         self.clamp_only(graph, proposed, verdicts);
         self.substituted = 0;
         self.held = 0;
+        let mut p = Predictions::<N>::new();
         let mut stage = [Stage::Local; N];
         let mut order = [0u8; N];
         let mut progress = [0.0f32; N];
@@ -316,15 +343,15 @@ impl<const N: usize> Shield<N> {
             let vehicle = &node.vehicle;
             let mut trajectory = [0.0; HORIZON_STEPS + 1];
             self.roll(vehicle, -self.config.fallback_decel_mps2, &mut trajectory);
-            self.brake[slot] = trajectory;
+            p.brake[slot] = trajectory;
             self.roll(vehicle, self.config.fallback_accel_mps2, &mut trajectory);
-            self.surge[slot] = trajectory;
-            self.reserve[slot] = match self.remembered_advice(vehicle) {
+            p.surge[slot] = trajectory;
+            p.reserve[slot] = match self.remembered_advice(vehicle) {
                 Some(accel) => self.clamp(accel, vehicle.speed_mps),
                 None => self.clamp(-self.config.fallback_decel_mps2, vehicle.speed_mps),
             };
-            self.roll(vehicle, self.reserve[slot], &mut trajectory);
-            self.chosen[slot] = trajectory;
+            self.roll(vehicle, p.reserve[slot], &mut trajectory);
+            p.chosen[slot] = trajectory;
             if matches!(verdicts[slot], Verdict::Advise(_)) {
                 stage[slot] = Stage::Undecided;
             }
@@ -346,7 +373,7 @@ impl<const N: usize> Shield<N> {
             let vehicle = &nodes[slot].vehicle;
             let mut candidates = [proposal; ALTERNATIVES + 1];
             let alternatives = [
-                self.reserve[slot],
+                p.reserve[slot],
                 0.0,
                 -0.5 * self.config.fallback_decel_mps2,
                 -self.config.fallback_decel_mps2,
@@ -367,7 +394,7 @@ impl<const N: usize> Shield<N> {
             for (k, &accel) in candidates.iter().enumerate() {
                 let mut trajectory = [0.0; HORIZON_STEPS + 1];
                 self.roll(vehicle, accel, &mut trajectory);
-                match self.first_violation(map, graph, slot, &trajectory, &stage) {
+                match self.first_violation(map, graph, &p, slot, &trajectory, &stage) {
                     None if !self.stalls_in_the_box(vehicle, span, &trajectory) => {
                         choice = Some((k, accel, trajectory));
                         break;
@@ -387,7 +414,7 @@ impl<const N: usize> Shield<N> {
             deferred[slot] = longest.is_some_and(|(step, ..)| step >= GRACE_STEPS);
             let verdict = match safe.or(longest.map(|(_, k, a, t)| (k, a, t))) {
                 Some((k, accel, trajectory)) => {
-                    self.chosen[slot] = trajectory;
+                    p.chosen[slot] = trajectory;
                     self.substituted += usize::from(k > 0);
                     Verdict::Advise(accel)
                 }
@@ -396,19 +423,19 @@ impl<const N: usize> Shield<N> {
             stage[slot] = if matches!(verdict, Verdict::Advise(_)) { Stage::Advised } else { Stage::Local };
             verdicts[slot] = verdict;
         }
-        self.settle(map, graph, &inside, &mut stage, &mut deferred, verdicts);
+        self.settle(map, graph, &p, &inside, &mut stage, &mut deferred, verdicts);
         self.deferred = deferred.iter().zip(stage.iter()).filter(|&(&d, &s)| d && s == Stage::Advised).count();
-        self.remember(graph, verdicts);
+        self.remember(graph, &p, verdicts);
     }
 
     /// Keeps this check's advice for the next one.
-    fn remember<const E: usize>(&mut self, graph: &Graph<N, E>, verdicts: &[Verdict; N]) {
+    fn remember<const E: usize>(&mut self, graph: &Graph<N, E>, p: &Predictions<N>, verdicts: &[Verdict; N]) {
         self.remembered = 0;
         for (slot, node) in graph.nodes().iter().enumerate() {
             if let Verdict::Advise(accel_mps2) = verdicts[slot] {
                 let vehicle = &node.vehicle;
                 self.last[self.remembered] =
-                    Advice { id: vehicle.id, path: vehicle.path, accel_mps2, next_s_m: self.chosen[slot][1] };
+                    Advice { id: vehicle.id, path: vehicle.path, accel_mps2, next_s_m: p.chosen[slot][1] };
                 self.remembered += 1;
             }
         }
@@ -417,10 +444,12 @@ impl<const N: usize> Shield<N> {
     /// The final check of every pair with what is now decided: the vehicles of a failing pair that are still
     /// outside the junction plan locally (those inside keep their advice, the better of two evils). Each round
     /// can only move vehicles from advised to local, so N + 1 rounds reach the fixed point.
+    #[expect(clippy::too_many_arguments, reason = "one check's state, passed down rather than kept in the shield")]
     fn settle<const E: usize>(
         &self,
         map: &IntersectionMap,
         graph: &Graph<N, E>,
+        p: &Predictions<N>,
         inside: &[bool; N],
         stage: &mut [Stage; N],
         deferred: &mut [bool; N],
@@ -441,11 +470,11 @@ impl<const N: usize> Shield<N> {
                     RelationKind::Crossing => self.crossing_violation(
                         map,
                         graph,
-                        (src, self.motion(src, stage[src])),
-                        (dst, self.motion(dst, stage[dst])),
+                        (src, p.motion(src, stage[src])),
+                        (dst, p.motion(dst, stage[dst])),
                     ),
                     RelationKind::SameLane if stage[dst] == Stage::Advised => {
-                        self.headway_violation(map, graph, (src, self.motion(src, stage[src])), dst, &self.chosen[dst])
+                        self.headway_violation(map, graph, (src, p.motion(src, stage[src])), dst, &p.chosen[dst])
                     }
                     RelationKind::SameLane => None,
                 };
@@ -470,21 +499,13 @@ impl<const N: usize> Shield<N> {
         }
     }
 
-    /// What the shield assumes of a slot at `stage`.
-    fn motion(&self, slot: usize, stage: Stage) -> Motion<'_> {
-        match stage {
-            // `chosen` holds the advice once decided and the reserve before.
-            Stage::Advised | Stage::Undecided => (&self.chosen[slot], &self.chosen[slot]),
-            Stage::Local => (&self.brake[slot], &self.surge[slot]),
-        }
-    }
-
     /// The first step at which `slot` following `trajectory` would be unsafe with a neighbour as it stands
     /// (`None`: safe with all of them; `HORIZON_STEPS + 1`: only past the horizon).
     fn first_violation<const E: usize>(
         &self,
         map: &IntersectionMap,
         graph: &Graph<N, E>,
+        p: &Predictions<N>,
         slot: usize,
         trajectory: &Trajectory,
         stage: &[Stage; N],
@@ -498,14 +519,14 @@ impl<const N: usize> Shield<N> {
                 match e.relation.kind() {
                     // Both directions are in the graph: the one into this slot suffices.
                     RelationKind::Crossing if dst == slot => {
-                        self.crossing_violation(map, graph, (slot, own), (src, self.motion(src, stage[src])))
+                        self.crossing_violation(map, graph, (slot, own), (src, p.motion(src, stage[src])))
                     }
                     RelationKind::SameLane if dst == slot => {
-                        self.headway_violation(map, graph, (src, self.motion(src, stage[src])), slot, trajectory)
+                        self.headway_violation(map, graph, (src, p.motion(src, stage[src])), slot, trajectory)
                     }
                     // A follower that plans locally keeps its own gap (the vehicle's planner follows its leader).
                     RelationKind::SameLane if src == slot && stage[dst] != Stage::Local => {
-                        let (follower, _) = self.motion(dst, stage[dst]);
+                        let (follower, _) = p.motion(dst, stage[dst]);
                         self.headway_violation(map, graph, (slot, own), dst, follower)
                     }
                     _ => None,

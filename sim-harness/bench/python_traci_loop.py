@@ -42,10 +42,11 @@ POSITION_SCALE_M = 100.0
 ACCEL_SCALE = 5.0
 CENTRE = "C"
 APPROACHES = ("S", "E", "N", "W")  # counter-clockwise, as the scenario's routes
+# The variables `sim-harness run` subscribes (its REPORTED_VARS): route and type are asked once per vehicle at
+# departure, the road is the lane id's prefix.
 VEHICLE_VARS = [
-    tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_LANEPOSITION, tc.VAR_ROAD_ID,
-    tc.VAR_LANE_ID, tc.VAR_ROUTE_ID, tc.VAR_TYPE, tc.VAR_EMISSIONCLASS, tc.VAR_CO2EMISSION,
-    tc.VAR_ELECTRICITYCONSUMPTION, tc.VAR_LENGTH,
+    tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_LANEPOSITION, tc.VAR_LANE_ID,
+    tc.VAR_CO2EMISSION,
 ]
 CLEARED_M = 15.0
 """A vehicle this far past its stop line has left the conflict area (junction half-size 7.2 m plus a car)."""
@@ -85,6 +86,7 @@ class Loop:
         self.speed_limit = speed_limit
         self.conflicts = movement_conflicts()
         self.movement: dict[str, int] = {}
+        self.electric: dict[str, bool] = {}
         self.adjacency = np.zeros((1, RELATIONS, N_MAX, N_MAX), np.float32)
         self.edge_features = np.zeros((1, N_MAX, N_MAX, 2), np.float32)
         self.timing = {"traci": 0.0, "graph": 0.0, "inference": 0.0, "actuation": 0.0}
@@ -96,8 +98,10 @@ class Loop:
             traci.vehicle.setSpeedMode(vid, 32)
             traci.vehicle.setLaneChangeMode(vid, 0)
             self.movement[vid] = movement_of(traci.vehicle.getRoute(vid))
+            self.electric[vid] = traci.vehicle.getTypeID(vid) == "electric"
         for vid in traci.simulation.getArrivedIDList():
             self.movement.pop(vid, None)
+            self.electric.pop(vid, None)
         context = traci.junction.getContextSubscriptionResults(CENTRE) or {}
         t1 = time.perf_counter()
 
@@ -105,7 +109,7 @@ class Loop:
         s = np.empty(len(ids))
         for i, vid in enumerate(ids):
             values = context[vid]
-            road, lane_pos = values[tc.VAR_ROAD_ID], values[tc.VAR_LANEPOSITION]
+            road, lane_pos = values[tc.VAR_LANE_ID].rpartition("_")[0], values[tc.VAR_LANEPOSITION]
             if road.startswith(":"):
                 s[i] = lane_pos
             elif road.endswith("2C"):
@@ -121,7 +125,7 @@ class Loop:
         accel = np.array([v[tc.VAR_ACCELERATION] for v in vals])
         xy = np.array([v[tc.VAR_POSITION] for v in vals]).reshape(n, 2)
         heading = np.radians(90.0 - np.array([v[tc.VAR_ANGLE] for v in vals]))  # SUMO: clockwise from north
-        electric = np.array([v[tc.VAR_TYPE] == "electric" for v in vals], np.float32)
+        electric = np.array([self.electric.get(v, False) for v in sel], np.float32)
         lanes = [v[tc.VAR_LANE_ID] for v in vals]
         move = np.array([self.movement.get(v, 0) for v in sel], np.int64)
         s_sel = s[chosen]

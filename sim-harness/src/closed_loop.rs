@@ -32,7 +32,23 @@ use serde::{Deserialize, Serialize};
 use crate::metrics::{Reward, Trip, VehicleStep, fairness_gap};
 use crate::scenario::{self, PlannedVehicle, ScenarioFiles, ScenarioSpec};
 use crate::sumo_map::{self, SumoMap};
-use crate::traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, SPEED_MODE_DEFAULT, StepBatch, Sumo, VEHICLE_VARS};
+use crate::traci::ids::vehicle;
+use crate::traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, SPEED_MODE_DEFAULT, StepBatch, Sumo};
+
+/// The vehicle variables the loop reads, subscribed for every vehicle near the junction in every step.
+///
+/// Only these: SUMO serves each subscribed variable per vehicle per step (strings are copied, emission models
+/// evaluated again), and on this loop its serving cost more CPU than its simulation. What never changes during
+/// a trip (route, type, length) comes from the scenario's plan; the road is part of the lane's id.
+pub const REPORTED_VARS: &[u8] = &[
+    vehicle::SPEED,
+    vehicle::ACCELERATION,
+    vehicle::POSITION,
+    vehicle::ANGLE,
+    vehicle::LANE_POSITION,
+    vehicle::LANE_ID,
+    vehicle::CO2_EMISSION,
+];
 
 /// Vehicles the RSU tracks beyond the `N_MAX` it controls.
 const TRACKED: usize = 128;
@@ -328,10 +344,8 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     departed: usize,
     batch: StepBatch,
     frame: [u8; MAX_COBS_FRAME_LEN],
-    /// RSU vehicle number → (SUMO id, speed) of the vehicles reported in the last step.
-    by_number: HashMap<u32, (String, f64)>,
-    /// SUMO id → (lane, position) in the last step, for the forensics.
-    lane_of: HashMap<String, (String, f64)>,
+    /// RSU vehicle number → the vehicles reported in the last step.
+    by_number: HashMap<u32, Reported>,
     /// The last [`KEPT_DECISIONS`] decisions' control records, newest last.
     recent: VecDeque<Vec<ControlRecord>>,
     /// Simulation time of the last finished trip or empty network, s.
@@ -354,7 +368,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             launch = launch.args(["--start", "--quit-on-end"]);
         }
         let mut sumo = Sumo::launch(&launch).map_err(|e| format!("starting SUMO: {e}"))?;
-        sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, VEHICLE_VARS).map_err(|e| e.to_string())?;
+        sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, REPORTED_VARS).map_err(|e| e.to_string())?;
         {
             use crate::traci::ids::simulation as sim;
             sumo.subscribe_simulation(&[
@@ -380,7 +394,6 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             batch: StepBatch::new(),
             frame: [0u8; MAX_COBS_FRAME_LEN],
             by_number: HashMap::new(),
-            lane_of: HashMap::new(),
             recent: VecDeque::with_capacity(KEPT_DECISIONS + 1),
             progress_s: 0.0,
             now_ms: 0,
@@ -484,13 +497,13 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         }
         // Reports, through the wire format and the RSU's own decoder.
         self.by_number.clear();
-        self.lane_of.clear();
         let mut vehicle_steps = Vec::with_capacity(step.vehicles.len());
         let mut petrol_co2_mg = 0.0;
         let mut co2_mg = 0.0;
         let mut petrol_vehicles = 0;
-        for (id, vars) in &step.vehicles {
-            let Some(t) = self.tracked.get_mut(id) else { continue };
+        // By value: the ids and lanes move into `by_number` (no copies in the hot loop).
+        for (id, vars) in step.vehicles {
+            let Some(t) = self.tracked.get_mut(&id) else { continue };
             let speed = vars.speed.unwrap_or(0.0);
             let co2 = vars.co2.unwrap_or(0.0);
             let petrol = t.planned.powertrain == scenario::Powertrain::Petrol;
@@ -501,14 +514,17 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 petrol_vehicles += 1;
             }
             vehicle_steps.push(VehicleStep { speed_mps: speed, co2_mg_s: co2, petrol });
-            self.by_number.insert(t.numeric_id, (id.clone(), speed));
             let (Some(lane), Some(lane_pos), Some((x, y)), Some(angle)) =
-                (&vars.lane_id, vars.lane_position, vars.position, vars.angle)
+                (vars.lane_id, vars.lane_position, vars.position, vars.angle)
             else {
+                let reported = Reported { id, speed_mps: speed, lane: String::new(), lane_position_m: 0.0 };
+                self.by_number.insert(t.numeric_id, reported);
                 continue;
             };
-            self.lane_of.insert(id.clone(), (lane.clone(), lane_pos));
-            let Some(position) = self.prepared.offsets.position(t.planned.path, lane, lane_pos) else { continue };
+            let position = self.prepared.offsets.position(t.planned.path, &lane, lane_pos);
+            let reported = Reported { id, speed_mps: speed, lane, lane_position_m: lane_pos };
+            self.by_number.insert(t.numeric_id, reported);
+            let Some(position) = position else { continue };
             let report = VehicleReport {
                 vehicle_id: t.numeric_id,
                 timestamp_ms: now_ms,
@@ -576,12 +592,14 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     fn apply(&mut self, phase: Phase) -> Result<Decided, String> {
         let started = std::time::Instant::now();
         let mut decided = Decided::default();
-        let (by_number, batch, lane_of, tracked) = (&self.by_number, &mut self.batch, &self.lane_of, &mut self.tracked);
+        let (by_number, batch, tracked) = (&self.by_number, &mut self.batch, &mut self.tracked);
         let records = self.recent.back_mut().ok_or("no decision open")?;
         let time_s = self.time_s;
         let to_commands = |advisory: &rsu_runtime::message::Advisory| {
-            let Some((id, speed)) = by_number.get(&advisory.vehicle_id) else { return Ok(()) };
-            let (lane, lane_position_m) = lane_of.get(id).cloned().unwrap_or_default();
+            let Some(Reported { id, speed_mps: speed, lane, lane_position_m }) = by_number.get(&advisory.vehicle_id)
+            else {
+                return Ok(());
+            };
             let (accel_mps2, local_planning) = match advisory.kind {
                 AdvisoryKind::Accelerate { accel_mps2, .. } => (Some(accel_mps2), None),
                 AdvisoryKind::UseLocalPlanning(reason) => (None, Some(format!("{reason:?}"))),
@@ -589,8 +607,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             records.push(ControlRecord {
                 time_s,
                 vehicle: id.clone(),
-                lane,
-                lane_position_m,
+                lane: lane.clone(),
+                lane_position_m: *lane_position_m,
                 speed_mps: *speed,
                 accel_mps2,
                 local_planning,
@@ -669,6 +687,17 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         }
         Ok(self.result)
     }
+}
+
+/// A vehicle as SUMO reported it in the last step.
+struct Reported {
+    /// SUMO id.
+    id: String,
+    speed_mps: f64,
+    /// Lane (empty if SUMO did not say), for the forensics.
+    lane: String,
+    /// m from the lane's start.
+    lane_position_m: f64,
 }
 
 /// The two halves of an RSU decision.
