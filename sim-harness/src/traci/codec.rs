@@ -204,6 +204,36 @@ fn count(n: usize, what: &str) -> Result<i32> {
     i32::try_from(n).map_err(|_| TraciError::protocol(format!("{what} too long to encode ({n} elements)")))
 }
 
+/// A short label for error messages, `"{prefix} 0x{id:02x}"`, built on the stack: decoding a step must not
+/// allocate for text that only an error would show.
+pub struct Label {
+    buf: [u8; Label::CAPACITY],
+    len: usize,
+}
+
+impl Label {
+    const CAPACITY: usize = 48;
+
+    /// The label; a prefix too long for the buffer is cut (at a character boundary).
+    pub fn new(prefix: &str, id: u8) -> Self {
+        const HEX: &[u8; 16] = b"0123456789abcdef";
+        let mut end = prefix.len().min(Self::CAPACITY - 5);
+        while !prefix.is_char_boundary(end) {
+            end -= 1;
+        }
+        let mut buf = [0u8; Self::CAPACITY];
+        buf[..end].copy_from_slice(&prefix.as_bytes()[..end]);
+        buf[end..end + 5].copy_from_slice(&[b' ', b'0', b'x', HEX[usize::from(id >> 4)], HEX[usize::from(id & 15)]]);
+        Self { buf, len: end + 5 }
+    }
+
+    /// The text.
+    pub fn as_str(&self) -> &str {
+        // Whole characters of a &str and ASCII: always UTF-8.
+        core::str::from_utf8(&self.buf[..self.len]).unwrap_or("label")
+    }
+}
+
 /// Appends a byte.
 pub fn put_u8(out: &mut Vec<u8>, v: u8) {
     out.push(v);
@@ -392,9 +422,13 @@ impl<'a> Reader<'a> {
 
     /// A string (i32 length, bytes). Invalid UTF-8 is replaced, not rejected.
     pub fn string(&mut self, what: &str) -> Result<String> {
+        Ok(String::from_utf8_lossy(self.string_bytes(what)?).into_owned())
+    }
+
+    /// A string's bytes (i32 length, bytes), borrowed: for a string that is usually skipped.
+    pub fn string_bytes(&mut self, what: &str) -> Result<&'a [u8]> {
         let n = self.count(1, what)?;
-        let bytes = self.take(n, what)?;
-        Ok(String::from_utf8_lossy(bytes).into_owned())
+        self.take(n, what)
     }
 
     /// A string list (i32 count, strings).
@@ -501,16 +535,22 @@ impl<'a> Reader<'a> {
     /// A status response to the command `expected`: Ok(None) for success, Ok(Some((kind, description)))
     /// for a failure; Err when the bytes are not a status for that command.
     pub fn status(&mut self, expected: u8) -> Result<Option<(StatusKind, String)>> {
-        let what = format!("status of command 0x{expected:02x}");
-        let (id, _len) = self.command_header(&what)?;
+        // Several statuses per step: neither the label nor an OK status's (empty) text allocates.
+        let label = Label::new("status of command", expected);
+        let what = label.as_str();
+        let (id, _len) = self.command_header(what)?;
         if id != expected {
             return Err(TraciError::protocol(format!(
                 "status for command 0x{id:02x} where one for 0x{expected:02x} was expected"
             )));
         }
-        let result = self.u8(&what)?;
-        let description = self.string(&what)?;
-        Ok(if result == super::ids::status::OK { None } else { Some((StatusKind::from_byte(result), description)) })
+        let result = self.u8(what)?;
+        let description = self.string_bytes(what)?;
+        Ok(if result == super::ids::status::OK {
+            None
+        } else {
+            Some((StatusKind::from_byte(result), String::from_utf8_lossy(description).into_owned()))
+        })
     }
 }
 
@@ -656,6 +696,21 @@ mod tests {
         for cut in 0..ok.len() {
             assert!(matches!(Reader::new(&ok[..cut]).status(0x02), Err(TraciError::Protocol(_))));
         }
+    }
+
+    #[test]
+    fn labels_name_the_command_without_allocating() {
+        assert_eq!(Label::new("status of command", 0xc4).as_str(), "status of command 0xc4");
+        assert_eq!(Label::new("", 0x0a).as_str(), " 0x0a");
+        // A prefix longer than the buffer is cut at a character boundary, never split.
+        let long = "é".repeat(40);
+        let label = Label::new(&long, 0xff);
+        assert!(label.as_str().ends_with(" 0xff"), "{}", label.as_str());
+        assert!(label.as_str().len() <= Label::CAPACITY);
+        assert!(label.as_str().starts_with("éé"));
+        // Errors still say which command they are about.
+        let truncated = [7, 0x02, 0x00, 0, 0, 0];
+        assert!(matches!(Reader::new(&truncated).status(0x02), Err(TraciError::Protocol(m)) if m.contains("0x02")));
     }
 
     #[test]

@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use super::codec::{Reader, Value};
+use super::codec::{Label, Reader, Value};
 use super::error::{Result, TraciError};
 use super::ids::{cmd, simulation, types, vehicle};
 
@@ -93,23 +93,25 @@ pub fn read_subscription_result(r: &mut Reader<'_>) -> Result<SubscriptionResult
     // responses, eclipse-sumo/sumo#10108): fields are read in sequence and the outer length decides.
     match id {
         0xe0..=0xef => {
-            let what = format!("variable subscription result 0x{id:02x}");
-            let object = r.string(&what)?;
-            let n = r.u8(&what)?;
+            let label = Label::new("variable subscription result", id);
+            let what = label.as_str();
+            let object = r.string(what)?;
+            let n = r.u8(what)?;
             let simulation_domain = id == cmd::SUBSCRIBE_SIMULATION + cmd::RESPONSE_OFFSET;
             let mut vars = Vec::with_capacity(n as usize);
             for _ in 0..n {
-                let var = r.u8(&what)?;
-                vars.push((var, var_value(r, var, simulation_domain, &what)?));
+                let var = r.u8(what)?;
+                vars.push((var, var_value(r, var, simulation_domain, what)?));
             }
             Ok(SubscriptionResult::Variable { response: id, object, vars })
         }
         0x90..=0x9f => {
-            let what = format!("context subscription result 0x{id:02x}");
-            let ego = r.string(&what)?;
-            let domain = r.u8(&what)?;
-            let n_vars = r.u8(&what)?;
-            let n_objects = r.i32(&what)?;
+            let label = Label::new("context subscription result", id);
+            let what = label.as_str();
+            let ego = r.string(what)?;
+            let domain = r.u8(what)?;
+            let n_vars = r.u8(what)?;
+            let n_objects = r.i32(what)?;
             let n_objects = usize::try_from(n_objects)
                 .map_err(|_| TraciError::protocol(format!("{what}: negative object count {n_objects}")))?;
             // Each object takes at least a 4-byte id length and 3 bytes per variable.
@@ -122,11 +124,11 @@ pub fn read_subscription_result(r: &mut Reader<'_>) -> Result<SubscriptionResult
             let simulation_domain = domain == cmd::GET_SIMULATION;
             let mut objects = Vec::with_capacity(n_objects);
             for _ in 0..n_objects {
-                let object = r.string(&what)?;
+                let object = r.string(what)?;
                 let mut vars = Vec::with_capacity(n_vars as usize);
                 for _ in 0..n_vars {
-                    let var = r.u8(&what)?;
-                    vars.push((var, var_value(r, var, simulation_domain, &what)?));
+                    let var = r.u8(what)?;
+                    vars.push((var, var_value(r, var, simulation_domain, what)?));
                 }
                 objects.push((object, vars));
             }
