@@ -19,6 +19,8 @@ echo "== cargo clippy (all targets, all features, -D warnings)"
 cargo clippy --workspace --all-targets --all-features -- -D warnings
 echo "== cargo test --workspace"
 cargo test --workspace
+echo "== sim-harness with libsumo (SUMO in-process): the same traffic as over TraCI"
+cargo test -p sim-harness --features libsumo --lib --test libsumo -- libsumo both_couplings one_simulation
 echo "== pytest model-export"
 .venv/bin/python -m pytest model-export -q
 echo "== ARM: thumbv7em-none-eabihf image and aarch64 tests under qemu"

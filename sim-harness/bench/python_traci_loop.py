@@ -7,8 +7,8 @@ Benchmark only, not product code: it shows what the Rust harness's speed is wort
 writing such a loop. It runs the SUMO configuration a `sim-harness run --out DIR` wrote (same network, demand
 and SUMO seed) and does each step's work the way a Python loop would:
 
-- `traci.simulationStep()`, one junction context subscription (the harness's 13 vehicle variables) and a
-  simulation subscription (departed / arrived / colliding), speed mode 32 for departed vehicles;
+- `traci.simulationStep()`, one junction context subscription (the seven vehicle variables the harness reads),
+  the departed and arrived ids asked each step, speed mode 32 for departed vehicles;
 - a typed graph in numpy: nodes `[s, v, ã, k]`, same-lane leader → follower edges, crossing edges both ways
   between vehicles of conflicting movements that have not cleared the junction, `[1/d, χ/π]` features in the
   receiver's frame; the rules are a simplified, vectorised form of `rsu_runtime::graph` (approximate conflict

@@ -43,7 +43,7 @@ use rsu_runtime::map::{ConflictKind, IntersectionMap, MAX_PATHS};
 use rsu_runtime::model::Policy;
 use serde::Serialize;
 
-use crate::closed_loop::{self, LoopConfig};
+use crate::closed_loop::{self, Coupling, LoopConfig};
 use crate::metrics::TripMetrics;
 use crate::scenario::{self, JunctionControl, Powertrain, ScenarioSpec, TripInfo};
 
@@ -500,8 +500,15 @@ pub fn run_fcfs_baseline(
     let map_file = spec.scenario.map(&spec.scenarios_dir);
     let bytes = std::fs::read(&map_file).map_err(|e| format!("{}: {e}", map_file.display()))?;
     let map = IntersectionMap::from_postcard(&bytes).map_err(|e| format!("{}: {e:?}", map_file.display()))?;
-    let config =
-        LoopConfig { spec: spec.clone(), seed, omega: 0.5, shield, work_dir: work_dir.to_path_buf(), gui: false };
+    let config = LoopConfig {
+        spec: spec.clone(),
+        seed,
+        omega: 0.5,
+        shield,
+        work_dir: work_dir.to_path_buf(),
+        gui: false,
+        coupling: Coupling::Traci,
+    };
     let result = closed_loop::run(&config, FcfsPolicy::new(&map))?;
     let infos = scenario::read_tripinfos(&result.tripinfo)?;
     let name = if shield { "fcfs" } else { "fcfs_no_shield" };

@@ -33,7 +33,7 @@ use crate::metrics::{Reward, Trip, VehicleStep, fairness_gap};
 use crate::scenario::{self, PlannedVehicle, ScenarioFiles, ScenarioSpec};
 use crate::sumo_map::{self, SumoMap};
 use crate::traci::ids::vehicle;
-use crate::traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, SPEED_MODE_DEFAULT, StepBatch, Sumo};
+use crate::traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, SPEED_MODE_DEFAULT, StepBatch, StepResult, Sumo};
 
 /// The vehicle variables the loop reads, subscribed for every vehicle near the junction in every step.
 ///
@@ -70,6 +70,18 @@ pub struct LoopConfig {
     pub work_dir: PathBuf,
     /// Open sumo-gui instead of sumo.
     pub gui: bool,
+    /// How the loop talks to SUMO.
+    pub coupling: Coupling,
+}
+
+/// How the loop talks to SUMO. Both run the same SUMO on the same files and give the same traffic.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Coupling {
+    /// SUMO as a child process over TraCI (TCP loopback, one round trip per step); any number side by side.
+    #[default]
+    Traci,
+    /// SUMO inside this process through libsumo (feature `libsumo`): no socket, one simulation per process.
+    Libsumo,
 }
 
 /// Per-step record.
@@ -272,6 +284,7 @@ pub struct Prepared {
     ends_at_collision: bool,
     work_dir: PathBuf,
     gui: bool,
+    coupling: Coupling,
 }
 
 impl Prepared {
@@ -292,6 +305,7 @@ impl Prepared {
             ends_at_collision: config.spec.ends_at_collision,
             work_dir: config.work_dir.clone(),
             gui: config.gui,
+            coupling: config.coupling,
         })
     }
 
@@ -336,13 +350,12 @@ struct Decided {
 struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     prepared: &'s Prepared,
     omega: f32,
-    sumo: Option<Sumo>,
+    link: Option<Link>,
     rsu: Box<Rsu<'s, P, N_MAX, E_MAX, TRACKED>>,
     keys: KeySet,
     tracked: BTreeMap<String, Tracked>,
     next_id: u32,
     departed: usize,
-    batch: StepBatch,
     frame: [u8; MAX_COBS_FRAME_LEN],
     /// RSU vehicle number → the vehicles reported in the last step.
     by_number: HashMap<u32, Reported>,
@@ -358,40 +371,19 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
 
 impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     fn start(prepared: &'s Prepared, config: &LoopConfig, policy: P) -> Result<Self, String> {
-        let mut launch = LaunchConfig { gui: prepared.gui, ..LaunchConfig::new() }
-            .arg("-c")
-            .arg(prepared.files.config.as_os_str())
-            .arg("--log")
-            .arg(prepared.work_dir.join("sumo.log").as_os_str());
-        if prepared.gui {
-            // Play at once and close at the end, so an eval sweep of many jobs needs no clicks.
-            launch = launch.args(["--start", "--quit-on-end"]);
-        }
-        let mut sumo = Sumo::launch(&launch).map_err(|e| format!("starting SUMO: {e}"))?;
-        sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, REPORTED_VARS).map_err(|e| e.to_string())?;
-        {
-            use crate::traci::ids::simulation as sim;
-            sumo.subscribe_simulation(&[
-                sim::DEPARTED_IDS,
-                sim::ARRIVED_IDS,
-                sim::COLLIDING_VEHICLES_IDS,
-                sim::COLLISIONS,
-            ])
-            .map_err(|e| e.to_string())?;
-        }
+        let link = Link::start(prepared)?;
         let rsu_config = RsuConfig { omega: config.omega, shield: config.shield, ..RsuConfig::default() };
         let keys = run_keys(config.seed);
         let rsu = Box::new(Rsu::new(prepared.map(), policy, rsu_config, &[], keys.clone()));
         Ok(Self {
             prepared,
             omega: config.omega,
-            sumo: Some(sumo),
+            link: Some(link),
             rsu,
             keys,
             tracked: BTreeMap::new(),
             next_id: 1,
             departed: 0,
-            batch: StepBatch::new(),
             frame: [0u8; MAX_COBS_FRAME_LEN],
             by_number: HashMap::new(),
             recent: VecDeque::with_capacity(KEPT_DECISIONS + 1),
@@ -428,18 +420,9 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     /// SUMO steps (applying the commands of the last decision), the vehicles' reports reach the RSU through the
     /// wire format and its own decoder, and the step's reward is computed.
     fn advance(&mut self) -> Result<Advanced, String> {
-        let sumo = self.sumo.as_mut().ok_or("the episode is over")?;
-        let step = match sumo.step(&mut self.batch) {
-            Ok(step) => step,
-            Err(e) => {
-                let at = format!("t = {:.1} s (step {})", self.time_s, self.result.steps + 1);
-                return Err(match sumo.exit_status() {
-                    Some(status) => format!("SUMO died during the step after {at} ({status}): {e}"),
-                    None => format!("SUMO step after {at} failed: {e}"),
-                });
-            }
-        };
-        self.batch.clear();
+        let link = self.link.as_mut().ok_or("the episode is over")?;
+        let (time_s, steps) = (self.time_s, self.result.steps);
+        let step = link.step(|| format!("t = {time_s:.1} s (step {})", steps + 1))?;
         self.result.steps += 1;
         let now_ms = (step.time * 1000.0).round() as u64;
         self.now_ms = now_ms;
@@ -467,7 +450,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 self.departed += 1;
             }
             // Speed mode 32: every SUMO check off, the RSU (or the vehicle's own planner) is in charge.
-            self.batch.set_speed_mode(id, SPEED_MODE_ALL_CHECKS_OFF).set_lane_change_mode(id, 0);
+            link.command(id, Command::SpeedMode(SPEED_MODE_ALL_CHECKS_OFF));
+            link.command(id, Command::LaneChangeMode(0));
         }
         let mut arrivals = 0;
         for id in &step.arrived {
@@ -592,7 +576,8 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     fn apply(&mut self, phase: Phase) -> Result<Decided, String> {
         let started = std::time::Instant::now();
         let mut decided = Decided::default();
-        let (by_number, batch, tracked) = (&self.by_number, &mut self.batch, &mut self.tracked);
+        let link = self.link.as_mut().ok_or("the episode is over")?;
+        let (by_number, tracked) = (&self.by_number, &mut self.tracked);
         let records = self.recent.back_mut().ok_or("no decision open")?;
         let time_s = self.time_s;
         let to_commands = |advisory: &rsu_runtime::message::Advisory| {
@@ -619,20 +604,20 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 AdvisoryKind::UseLocalPlanning(_) => SPEED_MODE_DEFAULT,
             };
             if control.speed_mode != mode {
-                batch.set_speed_mode(id, mode);
+                link.command(id, Command::SpeedMode(mode));
                 control.speed_mode = mode;
             }
             match advisory.kind {
                 AdvisoryKind::Accelerate { accel_mps2, .. } => {
                     decided.advised += 1;
                     let target = (speed + f64::from(accel_mps2) * DT_S).max(0.0);
-                    batch.set_speed(id, target);
+                    link.command(id, Command::Speed(target));
                     control.speed_held = true;
                 }
                 AdvisoryKind::UseLocalPlanning(_) => {
                     decided.local_planning += 1;
                     if control.speed_held {
-                        batch.release_speed(id);
+                        link.command(id, Command::ReleaseSpeed);
                         control.speed_held = false;
                     }
                 }
@@ -682,11 +667,141 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             + stats.rejected_tampered
             + stats.rejected_wrong_key
             + stats.rejected_replayed;
-        if let Some(sumo) = self.sumo.take() {
-            sumo.close().map_err(|e| format!("closing SUMO: {e}"))?;
+        if let Some(link) = self.link.take() {
+            link.close()?;
         }
         Ok(self.result)
     }
+}
+
+/// The loop's connection to SUMO: commands for the next step, the step, its result.
+enum Link {
+    /// Commands queue in the batch and go with the step in one message.
+    Traci { sumo: Box<Sumo>, batch: StepBatch },
+    /// Commands run at once (as TraCI runs a message's commands before its step); the first failure is
+    /// reported by the step, as TraCI reports a rejected command with the step's answer.
+    #[cfg(feature = "libsumo")]
+    Libsumo { sumo: crate::libsumo::Libsumo, failed: Option<String> },
+}
+
+impl Link {
+    fn start(prepared: &Prepared) -> Result<Link, String> {
+        let log = prepared.work_dir.join("sumo.log");
+        match prepared.coupling {
+            Coupling::Traci => {
+                let mut launch = LaunchConfig { gui: prepared.gui, ..LaunchConfig::new() }
+                    .arg("-c")
+                    .arg(prepared.files.config.as_os_str())
+                    .arg("--log")
+                    .arg(log.as_os_str());
+                if prepared.gui {
+                    // Play at once and close at the end, so an eval sweep of many jobs needs no clicks.
+                    launch = launch.args(["--start", "--quit-on-end"]);
+                }
+                let mut sumo = Sumo::launch(&launch).map_err(|e| format!("starting SUMO: {e}"))?;
+                sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, REPORTED_VARS).map_err(|e| e.to_string())?;
+                use crate::traci::ids::simulation as sim;
+                sumo.subscribe_simulation(&[
+                    sim::DEPARTED_IDS,
+                    sim::ARRIVED_IDS,
+                    sim::COLLIDING_VEHICLES_IDS,
+                    sim::COLLISIONS,
+                ])
+                .map_err(|e| e.to_string())?;
+                Ok(Link::Traci { sumo: Box::new(sumo), batch: StepBatch::new() })
+            }
+            Coupling::Libsumo if prepared.gui => {
+                Err("libsumo has no GUI: watch a run with the TraCI coupling (`--sumo traci --gui`)".into())
+            }
+            #[cfg(feature = "libsumo")]
+            Coupling::Libsumo => {
+                let config = prepared.files.config.as_os_str();
+                let options = [
+                    "-c".as_ref(),
+                    config,
+                    "--log".as_ref(),
+                    log.as_os_str(),
+                    "--no-step-log".as_ref(),
+                    "true".as_ref(),
+                ];
+                let sumo = crate::libsumo::Libsumo::start::<&std::ffi::OsStr>(&options)
+                    .map_err(|e| format!("starting SUMO (libsumo): {e}"))?;
+                Ok(Link::Libsumo { sumo, failed: None })
+            }
+            #[cfg(not(feature = "libsumo"))]
+            Coupling::Libsumo => Err("this sim-harness was built without libsumo: rebuild it with \
+                                      `--features libsumo`, or use the TraCI coupling (`--sumo traci`)"
+                .into()),
+        }
+    }
+
+    /// Queues (TraCI) or runs (libsumo) one command for vehicle `id` before the next step.
+    fn command(&mut self, id: &str, command: Command) {
+        match self {
+            Link::Traci { batch, .. } => {
+                match command {
+                    Command::Speed(speed_mps) => batch.set_speed(id, speed_mps),
+                    Command::ReleaseSpeed => batch.release_speed(id),
+                    Command::SpeedMode(mode) => batch.set_speed_mode(id, mode),
+                    Command::LaneChangeMode(mode) => batch.set_lane_change_mode(id, mode),
+                };
+            }
+            #[cfg(feature = "libsumo")]
+            Link::Libsumo { sumo, failed } => {
+                let outcome = match command {
+                    Command::Speed(speed_mps) => sumo.set_speed(id, speed_mps),
+                    // A negative speed hands the speed back, as TraCI's release does.
+                    Command::ReleaseSpeed => sumo.set_speed(id, -1.0),
+                    Command::SpeedMode(mode) => sumo.set_speed_mode(id, mode),
+                    Command::LaneChangeMode(mode) => sumo.set_lane_change_mode(id, mode),
+                };
+                if let Err(e) = outcome {
+                    failed.get_or_insert(e);
+                }
+            }
+        }
+    }
+
+    /// Runs one step with the commands given since the last one; `at` names the time the step starts from
+    /// in an error.
+    fn step(&mut self, at: impl Fn() -> String) -> Result<StepResult, String> {
+        match self {
+            Link::Traci { sumo, batch } => {
+                let step = sumo.step(batch).map_err(|e| match sumo.exit_status() {
+                    Some(status) => format!("SUMO died during the step after {} ({status}): {e}", at()),
+                    None => format!("SUMO step after {} failed: {e}", at()),
+                });
+                batch.clear();
+                step
+            }
+            #[cfg(feature = "libsumo")]
+            Link::Libsumo { sumo, failed } => {
+                if let Some(e) = failed.take() {
+                    return Err(format!("a command for the step after {} failed: {e}", at()));
+                }
+                sumo.step().map_err(|e| format!("SUMO step after {} failed: {e}", at()))
+            }
+        }
+    }
+
+    fn close(self) -> Result<(), String> {
+        match self {
+            Link::Traci { sumo, .. } => (*sumo).close().map(|_| ()).map_err(|e| format!("closing SUMO: {e}")),
+            #[cfg(feature = "libsumo")]
+            Link::Libsumo { sumo, .. } => sumo.close(),
+        }
+    }
+}
+
+/// What the loop tells SUMO about a vehicle.
+#[derive(Clone, Copy)]
+enum Command {
+    /// Hold this speed, m/s.
+    Speed(f64),
+    /// Speed back to SUMO's car-following model.
+    ReleaseSpeed,
+    SpeedMode(i32),
+    LaneChangeMode(i32),
 }
 
 /// A vehicle as SUMO reported it in the last step.
@@ -881,8 +996,8 @@ impl<'s> Env<'s> {
 
     fn end(&mut self) {
         self.done = true;
-        if let Some(sumo) = self.state.sumo.take() {
-            let _ = sumo.close();
+        if let Some(link) = self.state.link.take() {
+            let _ = link.close();
         }
     }
 

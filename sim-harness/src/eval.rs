@@ -26,7 +26,7 @@ use rsu_runtime::model::Policy;
 use rsu_runtime::onnx::write_atomically;
 use serde::{Deserialize, Serialize};
 
-use crate::closed_loop::{self, LoopConfig, RunResult};
+use crate::closed_loop::{self, Coupling, LoopConfig, RunResult};
 use crate::metrics::TripMetrics;
 use crate::pareto::{self, Clustering, LinearFit, Point};
 use crate::scenario::{self, ScenarioSpec};
@@ -640,6 +640,8 @@ where
                             shield: config.shield,
                             work_dir: work_dir.clone(),
                             gui: config.gui,
+                            // Jobs run side by side on threads: libsumo allows one simulation per process.
+                            coupling: Coupling::Traci,
                         };
                         let plan = scenario::plan(&spec, job.key.seed)?;
                         let routes: HashMap<String, u8> = plan.into_iter().map(|v| (v.id, v.path)).collect();

@@ -5,6 +5,8 @@ pub mod baselines;
 pub mod check;
 pub mod closed_loop;
 pub mod eval;
+#[cfg(feature = "libsumo")]
+pub mod libsumo;
 pub mod metrics;
 pub mod model_file;
 pub mod pareto;

@@ -23,7 +23,7 @@ use rsu_runtime::shield::{Shield, ShieldConfig, Verdict};
 use rsu_runtime::tract::TractPolicy;
 use serde::Serialize;
 
-use sim_harness::closed_loop::{self, LoopConfig};
+use sim_harness::closed_loop::{self, Coupling, LoopConfig};
 use sim_harness::eval::{self, EvalConfig, EvalScenario};
 use sim_harness::scenario::ScenarioSpec;
 use sim_harness::scenes;
@@ -68,6 +68,14 @@ enum ScenarioName {
     Paper,
     /// The reference code's setting.
     Reference,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+enum SumoCoupling {
+    /// SUMO as a child process over TraCI.
+    Traci,
+    /// SUMO in this process through libsumo.
+    Libsumo,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
@@ -239,6 +247,10 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "results/run")]
         out: PathBuf,
+        /// How to talk to SUMO: `traci` (a child process over TCP) or `libsumo` (SUMO inside this process, no
+        /// socket; needs a build with `--features libsumo`). Same traffic either way.
+        #[arg(long, value_enum, default_value_t = SumoCoupling::Traci)]
+        sumo: SumoCoupling,
     },
     /// Print a policy's actions for one recorded scene (`{"omega": w, "reports": [...]}`) as JSON.
     Infer {
@@ -410,7 +422,7 @@ fn run(cli: Cli) -> Result<(), String> {
             write_atomically(&out, json.as_bytes()).map_err(|e| format!("writing {}: {e}", out.display()))?;
             eprintln!("wrote {} scenes to {}", golden.scenes.len(), out.display());
         }
-        Command::Run { sim, omega, out } => {
+        Command::Run { sim, omega, out, sumo } => {
             if !(0.0..=1.0).contains(&omega) {
                 return Err(format!("--omega must lie in [0, 1], got {omega}"));
             }
@@ -428,6 +440,10 @@ fn run(cli: Cli) -> Result<(), String> {
                 shield: sim.shield == OnOff::On,
                 work_dir: out.join("sumo"),
                 gui: sim.gui,
+                coupling: match sumo {
+                    SumoCoupling::Traci => Coupling::Traci,
+                    SumoCoupling::Libsumo => Coupling::Libsumo,
+                },
             };
             let policy = load_policy(&sim.model, sim.backend)?;
             let result = closed_loop::run(&config, policy.instance()?)

@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use rsu_runtime::graph::{EDGE_FEATURES, N_MAX, NODE_FEATURES, RELATIONS};
 use serde::{Deserialize, Serialize};
 
-use crate::closed_loop::{DT_S, Env, LoopConfig, Observation, Prepared, Transition};
+use crate::closed_loop::{Coupling, DT_S, Env, LoopConfig, Observation, Prepared, Transition};
 use crate::scenario::ScenarioSpec;
 
 /// Protocol version.
@@ -232,7 +232,15 @@ impl<R: Read, W: Write> Server<'_, R, W> {
             ScenarioName::Reference => ScenarioSpec::reference(),
         };
         let spec = if duration_s > 0.0 { spec.with_duration_s(duration_s) } else { spec };
-        Ok(LoopConfig { spec, seed, omega, shield, work_dir: self.options.work_dir.clone(), gui: false })
+        Ok(LoopConfig {
+            spec,
+            seed,
+            omega,
+            shield,
+            work_dir: self.options.work_dir.clone(),
+            gui: false,
+            coupling: Coupling::Traci,
+        })
     }
 
     /// Runs the session: requests until `Close` or end of input.

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use rsu_runtime::graph::N_MAX;
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
-use sim_harness::closed_loop::{LoopConfig, run};
+use sim_harness::closed_loop::{Coupling, LoopConfig, run};
 use sim_harness::scenario::{ScenarioSpec, read_tripinfos};
 
 fn work_dir(name: &str) -> PathBuf {
@@ -24,6 +24,7 @@ fn closed_loop_agrees_with_sumo_tripinfo() {
         shield: true,
         work_dir: dir.clone(),
         gui: false,
+        coupling: Coupling::Traci,
     };
     let result = run(&config, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
     assert_eq!(result.steps, 1200);
@@ -77,6 +78,7 @@ fn shield_off_is_reported_and_runs() {
         shield: false,
         work_dir: dir.clone(),
         gui: false,
+        coupling: Coupling::Traci,
     };
     let result = run(&config, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
     assert!(!result.shield);
@@ -111,6 +113,7 @@ fn a_collision_ends_a_reference_episode_and_a_learners_episode() {
             shield: false,
             work_dir: dir.clone(),
             gui: false,
+            coupling: Coupling::Traci,
         };
         let result = run(&config, FullThrottle).expect("closed loop runs");
         if result.collisions > 0 {
@@ -168,6 +171,7 @@ fn a_run_in_which_no_trip_finishes_is_reported_as_stalled_with_every_vehicle_in_
         shield: true,
         work_dir: work_dir(name),
         gui: false,
+        coupling: Coupling::Traci,
     };
     let parked = config("stall");
     let result = run(&parked, FullBrake).expect("closed loop runs");
