@@ -7,8 +7,9 @@ Reads what `scripts/bench-scaling.sh` measured (it runs this at the end):
 
 - per-step native inference at every N, from criterion's `per_step_recorded` / `per_step_complete` groups
   (`benches/inference.rs`: recorded paper-scenario graphs, and the complete graph on the same vehicles);
-- one `sim-harness run` per demand (`DIR/d<veh_per_h>/run.json` and `steps.csv`): closed-loop steps per
-  second, and the RSU's decision time per step (`decision_us`: graph, inference, shield, advisories).
+- one `sim-harness run` per demand (`DIR/d<veh_per_h>/run.json` and `steps.csv`, SUMO over TraCI; and, where
+  present, `DIR/libsumo/d<veh_per_h>/` for `--sumo libsumo`): closed-loop steps per second, and the RSU's
+  decision time per step (`decision_us`: graph, inference, shield, advisories).
 
 Writes `scaling.svg` (two panels) and `scaling.md` (the same numbers as a table). Nothing is computed here but
 means and ratios of those measurements.
@@ -30,9 +31,14 @@ from model_export.export import atomic_write_bytes
 GROUPS = {"per_step_recorded": "recorded paper-scenario graphs", "per_step_complete": "complete graph"}
 
 
+COUPLINGS = {"traci": "sim-harness run (TraCI), native, shield on",
+             "libsumo": "sim-harness run --sumo libsumo, native, shield on"}
+
+
 @dataclass(frozen=True)
 class DemandRun:
     demand: int
+    coupling: str
     steps: int
     wall_s: float
     mean_vehicles: float
@@ -57,7 +63,7 @@ def criterion_curve(criterion: Path, group: str) -> dict[int, float]:
     return dict(sorted(curve.items()))
 
 
-def demand_run(directory: Path) -> DemandRun:
+def demand_run(directory: Path, coupling: str) -> DemandRun:
     run = json.loads((directory / "run.json").read_text())
     with open(directory / "steps.csv", newline="") as file:
         rows = list(csv.DictReader(file))
@@ -66,6 +72,7 @@ def demand_run(directory: Path) -> DemandRun:
     decisions = sorted(float(r["decision_us"]) for r in rows)
     return DemandRun(
         demand=int(directory.name.removeprefix("d")),
+        coupling=coupling,
         steps=int(run["steps"]),
         wall_s=float(run["wall_s"]),
         mean_vehicles=statistics.fmean(int(r["vehicles"]) for r in rows),
@@ -76,7 +83,7 @@ def demand_run(directory: Path) -> DemandRun:
 
 # ----- the figure: two line panels, hand-written SVG (no plotting dependency) ----------------------------------
 
-WIDTH, HEIGHT, PANEL_W, PANEL_H, MARGIN = 920, 380, 360, 260, 70
+WIDTH, HEIGHT, PANEL_W, PANEL_H, MARGIN = 920, 410, 360, 260, 70
 COLOURS = ("#1f77b4", "#d62728", "#2ca02c")
 
 
@@ -118,7 +125,8 @@ def _panel(x0: float, title: str, x_label: str, y_label: str, series: list[tuple
         path = " ".join(f"{sx(x):.1f},{sy(y):.1f}" for x, y in points)
         parts.append(f'<polyline points="{path}" fill="none" stroke="{colour}" stroke-width="2"/>')
         parts += [f'<circle cx="{sx(x):.1f}" cy="{sy(y):.1f}" r="3" fill="{colour}"/>' for x, y in points]
-        parts.append(f'<text x="{x0 + 10}" y="{top + 18 + 16 * k}" fill="{colour}">{name}</text>')
+        # Below the axis label: inside the panel a legend would cover the curves' high points.
+        parts.append(f'<text x="{x0}" y="{top + PANEL_H + 58 + 16 * k}" fill="{colour}">{name}</text>')
     return parts
 
 
@@ -128,7 +136,8 @@ def svg(curves: dict[str, dict[int, float]], runs: Sequence[DemandRun]) -> str:
                   x_max=max(max(c) for c in curves.values()))
     right = _panel(MARGIN + PANEL_W + 120, "closed loop in SUMO (paper scenario)", "demand, veh/h",
                    "steps per second",
-                   [("sim-harness run, native, shield on", [(float(r.demand), r.steps_per_s) for r in runs])],
+                   [(label, [(float(r.demand), r.steps_per_s) for r in runs if r.coupling == coupling])
+                    for coupling, label in COUPLINGS.items() if any(r.coupling == coupling for r in runs)],
                    x_max=max(r.demand for r in runs))
     body = "\n".join(left + right)
     return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" '
@@ -142,10 +151,10 @@ def table(curves: dict[str, dict[int, float]], runs: Sequence[DemandRun]) -> str
     lines = ["| N | " + " | ".join(str(n) for n in shown) + " |", "|---|" + "---:|" * len(shown)]
     for group, curve in curves.items():
         lines.append(f"| {GROUPS[group]}, µs | " + " | ".join(f"{curve[n]:.1f}" for n in shown) + " |")
-    lines += ["", "| demand | steps | wall | steps/s | mean vehicles | decision mean | decision p99 |",
-              "|---:|---:|---:|---:|---:|---:|---:|"]
+    lines += ["", "| demand | SUMO coupling | steps | wall | steps/s | mean vehicles | decision mean | decision p99 |",
+              "|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in runs:
-        lines.append(f"| {r.demand} veh/h | {r.steps} | {r.wall_s:.1f} s | {r.steps_per_s:.0f} | "
+        lines.append(f"| {r.demand} veh/h | {r.coupling} | {r.steps} | {r.wall_s:.1f} s | {r.steps_per_s:.0f} | "
                      f"{r.mean_vehicles:.1f} | {r.mean_decision_us:.1f} µs | {r.p99_decision_us:.1f} µs |")
     return "\n".join(lines) + "\n"
 
@@ -157,11 +166,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
     curves = {group: criterion_curve(args.criterion, group) for group in GROUPS}
-    run_dirs = sorted((d for d in args.runs.glob("d*") if (d / "run.json").is_file()),
-                      key=lambda d: int(d.name.removeprefix("d")))
-    if not run_dirs:
+    runs = []
+    for coupling, folder in (("traci", args.runs), ("libsumo", args.runs / "libsumo")):
+        run_dirs = sorted((d for d in folder.glob("d*") if (d / "run.json").is_file()),
+                          key=lambda d: int(d.name.removeprefix("d")))
+        runs += [demand_run(d, coupling) for d in run_dirs]
+    if not runs:
         raise SystemExit(f"bench_scaling: no d<veh_per_h>/run.json under {args.runs}")
-    runs = [demand_run(d) for d in run_dirs]
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(args.out / "scaling.svg", svg(curves, runs).encode())
     text = table(curves, runs)

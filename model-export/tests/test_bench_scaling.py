@@ -30,14 +30,17 @@ def test_figure_and_table_come_from_the_measurements(tmp_path: Path) -> None:
     write_criterion(tmp_path / "criterion", "per_step_complete", {1: 1500.0, 4: 10000.0, 32: 124000.0})
     write_run(tmp_path / "runs", 600, 3000, 0.5, [10.0] * 99 + [50.0])
     write_run(tmp_path / "runs", 2400, 3000, 1.5, [20.0] * 100)
+    write_run(tmp_path / "runs" / "libsumo", 600, 3000, 0.25, [10.0] * 100)
     assert bench_scaling.main(["--criterion", str(tmp_path / "criterion"), "--runs", str(tmp_path / "runs"),
                                "--out", str(tmp_path / "out")]) == 0
     table = (tmp_path / "out" / "scaling.md").read_text()
     assert "| recorded paper-scenario graphs, µs | 1.5 | 6.0 | 87.0 |" in table
-    assert "| 600 veh/h | 3000 | 0.5 s | 6000 | 2.0 | 10.4 µs | 10.0 µs |" in table
-    assert "| 2400 veh/h | 3000 | 1.5 s | 2000 |" in table
+    assert "| 600 veh/h | traci | 3000 | 0.5 s | 6000 | 2.0 | 10.4 µs | 10.0 µs |" in table
+    assert "| 2400 veh/h | traci | 3000 | 1.5 s | 2000 |" in table
+    assert "| 600 veh/h | libsumo | 3000 | 0.2 s | 12000 |" in table
     figure = (tmp_path / "out" / "scaling.svg").read_text()
-    assert figure.startswith("<svg") and figure.count("<polyline") == 3
+    # Two inference curves, and one closed-loop curve per SUMO coupling.
+    assert figure.startswith("<svg") and figure.count("<polyline") == 4
 
 
 def test_a_run_without_decision_times_is_refused(tmp_path: Path) -> None:
