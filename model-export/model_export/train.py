@@ -105,6 +105,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per ω (reference scenario)")
     parser.add_argument("--eval-duration", type=float, default=120.0, help="simulated s per ω (paper scenario)")
     parser.add_argument("--eval-jobs", type=int, default=2)
+    parser.add_argument("--eval-sumo", choices=("traci", "libsumo"), default="traci",
+                        help="how the evaluation's harness runs SUMO (libsumo: in-process, one job at a time, "
+                             "~10 ms instead of ~200 ms per episode start; needs a harness built with "
+                             "--features libsumo; same results)")
     parser.add_argument("--episode-duration", type=float, default=0.0,
                         help="simulated s per training episode (0: the scenario's own, paper 300, reference 100)")
     parser.add_argument("--threads", type=int, default=1,
@@ -181,7 +185,7 @@ def evaluate(agent: TD3, step: int, args: argparse.Namespace, harness: Path) -> 
     export_actor(agent.actor, model_path, f"train:{args.scenario}:seed{args.seed}:step{step}", args.seed)
     command = [str(harness), "eval", "--model", str(model_path), "--scenario", args.scenario,
                "--omegas", str(args.eval_omegas), "--seed", str(EVAL_SEED), "--shield", "off",
-               "--jobs", str(args.eval_jobs), "--out", str(eval_dir)]
+               "--jobs", str(args.eval_jobs), "--sumo", args.eval_sumo, "--out", str(eval_dir)]
     if args.scenario == "reference":
         command += ["--episodes", str(args.eval_episodes)]
     else:

@@ -75,7 +75,8 @@ pub struct LoopConfig {
 }
 
 /// How the loop talks to SUMO. Both run the same SUMO on the same files and give the same traffic.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Coupling {
     /// SUMO as a child process over TraCI (TCP loopback, one round trip per step); any number side by side.
     #[default]

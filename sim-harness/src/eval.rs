@@ -90,6 +90,11 @@ pub struct EvalConfig {
     /// rerun rather than reused, since there would be nothing to watch. Absent from older reports.
     #[serde(default)]
     pub gui: bool,
+    /// How the jobs talk to SUMO. With libsumo (SUMO in this process: ~10 ms to start a simulation where a
+    /// TraCI child takes ~200 ms) the jobs run one at a time, SUMO's state being one per process. The traffic
+    /// is the same either way, so it is not part of a job's key. Absent from older reports (TraCI).
+    #[serde(default)]
+    pub coupling: Coupling,
 }
 
 /// The paper's demand, veh/h: what files written before `demand_veh_h` existed ran.
@@ -109,7 +114,7 @@ impl EvalConfig {
 
     /// Worker threads actually used: one under `gui`, so that one sumo-gui window is open at a time.
     pub fn workers(&self) -> usize {
-        if self.gui { 1 } else { self.jobs }
+        if self.gui || self.coupling == Coupling::Libsumo { 1 } else { self.jobs }
     }
 
     /// Episodes per ω actually run.
@@ -621,6 +626,8 @@ where
     let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
     if config.gui && config.jobs > 1 {
         eprintln!("[eval] sumo-gui: running the {} jobs one at a time", todo.len());
+    } else if config.coupling == Coupling::Libsumo && config.jobs > 1 {
+        eprintln!("[eval] libsumo: running the {} jobs one at a time (one SUMO per process)", todo.len());
     }
     let workers = config.workers().min(todo.len()).max(1);
     std::thread::scope(|scope| {
@@ -640,8 +647,7 @@ where
                             shield: config.shield,
                             work_dir: work_dir.clone(),
                             gui: config.gui,
-                            // Jobs run side by side on threads: libsumo allows one simulation per process.
-                            coupling: Coupling::Traci,
+                            coupling: config.coupling,
                         };
                         let plan = scenario::plan(&spec, job.key.seed)?;
                         let routes: HashMap<String, u8> = plan.into_iter().map(|v| (v.id, v.path)).collect();

@@ -9,7 +9,7 @@
 //!
 //! What differs from TraCI:
 //! - SUMO's global state makes it **one simulation per process** at a time: [`Libsumo::start`] refuses a
-//!   second one while the first is open (`eval`'s parallel jobs use TraCI).
+//!   second one while the first is open (`eval` on libsumo runs its jobs one at a time).
 //! - SUMO prints its warnings on this process's stderr (and into `--log`), not into a child's pipe.
 //! - A SUMO that *crashes* takes this process with it; an error it reports (bad option, unknown vehicle, a
 //!   failing step) comes back as an `Err` naming the call.

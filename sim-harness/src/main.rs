@@ -112,9 +112,21 @@ struct SimArgs {
     /// Watch it in sumo-gui (`eval` then runs its jobs one at a time and reruns finished ones).
     #[arg(long)]
     gui: bool,
+    /// How to talk to SUMO: `traci` (a child process over TCP) or `libsumo` (SUMO inside this process, no
+    /// socket, ~10 ms instead of ~200 ms to start one; `eval` then runs its jobs one at a time). Needs a build
+    /// with `--features libsumo`. Same traffic either way.
+    #[arg(long, value_enum, default_value_t = SumoCoupling::Traci)]
+    sumo: SumoCoupling,
 }
 
 impl SimArgs {
+    fn coupling(&self) -> Coupling {
+        match self.sumo {
+            SumoCoupling::Traci => Coupling::Traci,
+            SumoCoupling::Libsumo => Coupling::Libsumo,
+        }
+    }
+
     /// Checks `--duration` and `--demand` (each must be a positive number).
     fn validate(&self) -> Result<(), String> {
         if !(self.duration.is_finite() && self.duration > 0.0) {
@@ -247,10 +259,6 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "results/run")]
         out: PathBuf,
-        /// How to talk to SUMO: `traci` (a child process over TCP) or `libsumo` (SUMO inside this process, no
-        /// socket; needs a build with `--features libsumo`). Same traffic either way.
-        #[arg(long, value_enum, default_value_t = SumoCoupling::Traci)]
-        sumo: SumoCoupling,
     },
     /// Print a policy's actions for one recorded scene (`{"omega": w, "reports": [...]}`) as JSON.
     Infer {
@@ -422,7 +430,7 @@ fn run(cli: Cli) -> Result<(), String> {
             write_atomically(&out, json.as_bytes()).map_err(|e| format!("writing {}: {e}", out.display()))?;
             eprintln!("wrote {} scenes to {}", golden.scenes.len(), out.display());
         }
-        Command::Run { sim, omega, out, sumo } => {
+        Command::Run { sim, omega, out } => {
             if !(0.0..=1.0).contains(&omega) {
                 return Err(format!("--omega must lie in [0, 1], got {omega}"));
             }
@@ -440,10 +448,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 shield: sim.shield == OnOff::On,
                 work_dir: out.join("sumo"),
                 gui: sim.gui,
-                coupling: match sumo {
-                    SumoCoupling::Traci => Coupling::Traci,
-                    SumoCoupling::Libsumo => Coupling::Libsumo,
-                },
+                coupling: sim.coupling(),
             };
             let policy = load_policy(&sim.model, sim.backend)?;
             let result = closed_loop::run(&config, policy.instance()?)
@@ -536,6 +541,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 out_dir: out.clone(),
                 keep,
                 gui: sim.gui,
+                coupling: sim.coupling(),
             };
             let policy = load_policy(&sim.model, sim.backend)?;
             let report = eval::run_eval(&config, || policy.instance())?;

@@ -5,6 +5,7 @@ use std::process::Command;
 
 use rsu_runtime::graph::N_MAX;
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
+use sim_harness::closed_loop::Coupling;
 use sim_harness::eval::{self, EvalConfig, EvalScenario, Report};
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -29,6 +30,7 @@ fn tiny_config(out_dir: &Path) -> EvalConfig {
         out_dir: out_dir.to_path_buf(),
         keep: false,
         gui: false,
+        coupling: Coupling::Traci,
     }
 }
 

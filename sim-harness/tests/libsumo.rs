@@ -8,6 +8,7 @@ use std::sync::Mutex;
 use rsu_runtime::graph::N_MAX;
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
 use sim_harness::closed_loop::{Coupling, LoopConfig, RunResult, run};
+use sim_harness::eval::{EvalConfig, EvalScenario, run_eval};
 use sim_harness::libsumo::Libsumo;
 use sim_harness::scenario::ScenarioSpec;
 
@@ -112,4 +113,37 @@ fn one_simulation_per_process_and_errors_not_panics() {
     let second = Libsumo::start::<&std::ffi::OsStr>(&options).expect("starts again after the close");
     second.close().expect("closes");
     let _ = std::fs::remove_dir_all(&config.work_dir);
+}
+
+#[test]
+fn eval_on_libsumo_reports_what_eval_on_traci_does() {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let config = |name: &str, coupling: Coupling| EvalConfig {
+        scenario: EvalScenario::Reference,
+        omegas: 3,
+        episodes: 2,
+        duration_s: 30.0,
+        demand_veh_h: sim_harness::scenario::PAPER_VEHICLES_PER_HOUR,
+        seed: 4,
+        backend: "native".into(),
+        model: "embedded".into(),
+        shield: false,
+        // Two jobs asked for: libsumo runs them one at a time instead of failing on the second SUMO.
+        jobs: 2,
+        out_dir: work_dir(name),
+        keep: false,
+        gui: false,
+        coupling,
+    };
+    let policy = || Ok(NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view()));
+    let (traci, libsumo) = (config("eval-traci", Coupling::Traci), config("eval-libsumo", Coupling::Libsumo));
+    let a = run_eval(&traci, policy).expect("eval over TraCI");
+    let b = run_eval(&libsumo, policy).expect("eval on libsumo");
+    assert_eq!(a.jobs_run, 6);
+    assert_eq!(b.jobs_run, 6);
+    assert!(format!("{:?}", a.records) == format!("{:?}", b.records), "per-ω records differ");
+    assert!(format!("{:?}", a.fronts) == format!("{:?}", b.fronts), "fronts differ");
+    for dir in [&traci.out_dir, &libsumo.out_dir] {
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }
