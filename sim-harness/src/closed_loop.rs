@@ -716,15 +716,8 @@ impl Link {
             }
             #[cfg(feature = "libsumo")]
             Coupling::Libsumo => {
-                let config = prepared.files.config.as_os_str();
-                let options = [
-                    "-c".as_ref(),
-                    config,
-                    "--log".as_ref(),
-                    log.as_os_str(),
-                    "--no-step-log".as_ref(),
-                    "true".as_ref(),
-                ];
+                // The configuration already turns the step log off (scenario::write).
+                let options = ["-c".as_ref(), prepared.files.config.as_os_str(), "--log".as_ref(), log.as_os_str()];
                 let sumo = crate::libsumo::Libsumo::start::<&std::ffi::OsStr>(&options)
                     .map_err(|e| format!("starting SUMO (libsumo): {e}"))?;
                 Ok(Link::Libsumo { sumo, failed: None })
@@ -767,14 +760,11 @@ impl Link {
     /// in an error.
     fn step(&mut self, at: impl Fn() -> String) -> Result<StepResult, String> {
         match self {
-            Link::Traci { sumo, batch } => {
-                let step = sumo.step(batch).map_err(|e| match sumo.exit_status() {
-                    Some(status) => format!("SUMO died during the step after {} ({status}): {e}", at()),
-                    None => format!("SUMO step after {} failed: {e}", at()),
-                });
-                batch.clear();
-                step
-            }
+            // `Sumo::step` empties the batch whatever the outcome.
+            Link::Traci { sumo, batch } => sumo.step(batch).map_err(|e| match sumo.exit_status() {
+                Some(status) => format!("SUMO died during the step after {} ({status}): {e}", at()),
+                None => format!("SUMO step after {} failed: {e}", at()),
+            }),
             #[cfg(feature = "libsumo")]
             Link::Libsumo { sumo, failed } => {
                 if let Some(e) = failed.take() {
