@@ -112,7 +112,8 @@ impl EvalConfig {
         }
     }
 
-    /// Worker threads actually used: one under `gui`, so that one sumo-gui window is open at a time.
+    /// Worker threads actually used: one under `gui`, so that one sumo-gui window is open at a time, and one on
+    /// libsumo, which holds one simulation per process.
     pub fn workers(&self) -> usize {
         if self.gui || self.coupling == Coupling::Libsumo { 1 } else { self.jobs }
     }
