@@ -1,13 +1,16 @@
 """Timings of the trainer's TD3 update on 1 CPU thread (as train.py runs): does it fit the training budget?
 
-    python -m model_export.bench_networks [--batch 256] [--repeats 30] [--threads 1]
+    python -m model_export.bench_networks [--batch 256] [--repeats 30] [--threads 1] [--learners 2]
 
 300k TD3 updates (each with two pack() calls, s and s') in about an hour means
 ≤ 11 ms per learning step. Two graph sizes, batch 256 each:
 - reference: the authors' scenario (4 vehicles, one per approach, 8–12 directed edges, mostly crossing);
 - paper: ~20 vehicles, ~150–250 edges (a busy junction: crossing pairs both ways, same-lane leader → follower).
 Every row is the median over repeats, after warm-up, with the fastest repeat beside it: on a shared machine the
-median absorbs other processes' load, the minimum is closer to what a quiet machine gives.
+median absorbs other processes' load, the minimum is closer to what a quiet machine gives. The last rows are the
+trainer's own step (minibatch drawn from a replay buffer, packed, one update), with one learner and with
+`--learners` data-parallel processes (`model_export.learners`), each timed over two consecutive updates (one with
+the delayed actor step) and halved.
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ import torch
 
 from model_export import contract
 from model_export.graphs import EDGE_DTYPE, CompactGraph, pack
-from model_export.replay import Batch
+from model_export.learners import ParallelLearners
+from model_export.replay import Batch, ReplayBuffer
 from model_export.td3 import TD3, TD3Config
 
 BUDGET_MS = 11.0
@@ -91,8 +95,32 @@ def timing_ms(step: Callable[[], object], repeats: int, warmup: int = 3) -> tupl
     return 1e3 * statistics.median(times), 1e3 * min(times)
 
 
+def sampled_updates(graphs: Sequence[CompactGraph], next_graphs: Sequence[CompactGraph], repeats: int,
+                    learners: int) -> dict[str, tuple[float, float]]:
+    """The training loop's update step (sample, pack, update) from a buffer of these transitions, per update."""
+    buffer = ReplayBuffer(len(graphs))
+    rng = np.random.default_rng(0)
+    for state, following in zip(graphs, next_graphs, strict=True):
+        following = CompactGraph(following.nodes, following.edges, state.omega)  # a transition keeps one ω
+        buffer.add(state, rng.uniform(contract.A_MIN, contract.A_MAX, state.num_nodes).astype(np.float32),
+                   np.array([0.5, -0.2, 0.0]), state.omega, following, False)
+    size = len(graphs)
+    config = TD3Config(batch_size=size)
+    lone = TD3(config, seed=0)
+
+    def per_update(update: Callable[[], object]) -> tuple[float, float]:
+        median, fastest = timing_ms(lambda: (update(), update()), repeats)
+        return median / 2, fastest / 2
+
+    rows = {"sample + update, 1 learner": per_update(lambda: lone.update(buffer.sample(size, rng)))}
+    if learners > 1:
+        with ParallelLearners(TD3(config, seed=0), learners, torch.get_num_threads()) as parallel:
+            rows[f"sample + update, {learners} learners"] = per_update(lambda: parallel.update(buffer, size, rng))
+    return rows
+
+
 def bench(name: str, graphs: Sequence[CompactGraph], next_graphs: Sequence[CompactGraph],
-          repeats: int) -> dict[str, tuple[float, float]]:
+          repeats: int, learners: int) -> dict[str, tuple[float, float]]:
     """The trainer's own update (`TD3.update`) on one fixed batch; the policy delay is steered by the counter."""
     agent = TD3(TD3Config(batch_size=len(graphs)), seed=0)
     rng = torch.Generator().manual_seed(0)
@@ -123,6 +151,7 @@ def bench(name: str, graphs: Sequence[CompactGraph], next_graphs: Sequence[Compa
     delayed = tuple(0.5 * (c + a) for c, a in zip(critic_only, with_actor))
     rows["update, policy delay 2 (mean)"] = delayed
     rows["  + 2 × pack (s and s')"] = tuple(d + 2 * p for d, p in zip(delayed, rows["pack (256 graphs)"]))
+    rows.update(sampled_updates(graphs, next_graphs, repeats, learners))
     print(f"{name}: V={states.num_nodes}, E={states.num_edges}, P={states.num_pairs} "
           f"({states.num_edges / max(len(graphs), 1):.1f} edges/graph)")
     return rows
@@ -133,6 +162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--learners", type=int, default=2, help="data-parallel learners of the last row (1: none)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -140,17 +170,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, make in (("reference", reference_graph), ("paper", paper_graph)):
         graphs = [make(rng) for _ in range(args.batch)]
         next_graphs = [make(rng) for _ in range(args.batch)]
-        results[name] = bench(name, graphs, next_graphs, args.repeats)
+        results[name] = bench(name, graphs, next_graphs, args.repeats, args.learners)
     print(f"\nbatch {args.batch}, {args.threads} threads, {args.repeats} repeats: median (min) in ms")
     print(f"{'':34} {'reference':>17} {'paper':>17}")
     for row in results["reference"]:
         cells = " ".join(f"{results[name][row][0]:8.2f} ({results[name][row][1]:6.2f})" for name in results)
         print(f"{row:34} {cells}")
-    total = "  + 2 × pack (s and s')"
+    totals = ["  + 2 × pack (s and s')", *(row for row in results["reference"] if row.startswith("sample + update"))]
     for name, rows in results.items():
-        median, fastest = rows[total]
-        print(f"{name}: {median:.1f} ms per update (min {fastest:.1f}) = {median / BUDGET_MS:.1f}× the "
-              f"{BUDGET_MS:.0f} ms budget; 300k updates ≈ {median * 300_000 / 3.6e6:.1f} h")
+        for total in totals:
+            median, fastest = rows[total]
+            print(f"{name}, {total.strip()}: {median:.1f} ms per update (min {fastest:.1f}) = "
+                  f"{median / BUDGET_MS:.1f}× the {BUDGET_MS:.0f} ms budget; 300k updates ≈ "
+                  f"{median * 300_000 / 3.6e6:.1f} h")
     return 0
 
 

@@ -113,11 +113,14 @@ class CsrIndex:
         """The block-diagonal matrix diag(A, …, A) of `heads` blocks: it maps [heads·cols, K] to [heads·rows, K],
         i.e. applies A to every head of a contiguous [heads, cols, K] tensor viewed as 2-d, without a copy."""
         rows, cols = self.shape
-        nnz = self.indices.shape[0]
-        shift = torch.arange(heads, dtype=torch.int64).unsqueeze(1)
-        offsets = torch.cat([(self.offsets[:-1] + shift * nnz).reshape(-1), self.offsets.new_tensor([heads * nnz])])
-        indices = (self.indices + shift * cols).reshape(-1)
-        weights = None if self.weights is None else self.weights.repeat(heads)
+        # numpy on views of the index tensors: built once per batch and map, a few small arrays, where the same
+        # arithmetic as torch ops cost ~10 dispatches (~2 ms of every twin-critic update).
+        offsets_np, indices_np = self.offsets.numpy(), self.indices.numpy()
+        nnz = indices_np.shape[0]
+        shift = np.arange(heads, dtype=np.int64)[:, None]
+        offsets = torch.from_numpy(np.append((offsets_np[:-1] + shift * nnz).reshape(-1), heads * nnz))
+        indices = torch.from_numpy((indices_np + shift * cols).reshape(-1))
+        weights = None if self.weights is None else torch.from_numpy(np.tile(self.weights.numpy(), heads))
         return CsrIndex(offsets, indices, weights, (heads * rows, heads * cols))
 
     def to_dense(self) -> torch.Tensor:
@@ -233,19 +236,52 @@ _EDGE_RECORD = np.dtype((np.void, EDGE_DTYPE.itemsize))
 _NO_EDGES = np.zeros(0, _EDGE_RECORD)
 
 
-def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
-    """Concatenate graphs (already validated: `CompactGraph.validate`) into one PackedBatch.
+@dataclass(frozen=True)
+class GraphArrays:
+    """Graphs concatenated but not yet packed: what `pack_arrays` needs, as plain numpy (cheap to pickle, so a
+    second learner process can receive its share of a minibatch and pack it itself).
 
-    Runs twice per training step (s and s'), so it is pure numpy over the concatenated arrays; the only
-    per-graph Python work is collecting the arrays. Graphs with no nodes are allowed.
+    Graph g's nodes are rows [Σ node_counts[:g], Σ node_counts[:g+1]) of `nodes`, its edges likewise; edge slots
+    are local to their graph, as in `CompactGraph`.
     """
+
+    nodes: np.ndarray  # [V, 4] f32
+    edges: np.ndarray  # [E] EDGE_DTYPE
+    node_counts: np.ndarray  # [G] int64
+    edge_counts: np.ndarray  # [G] int64
+    omegas: np.ndarray  # [G] f32
+
+    @property
+    def num_graphs(self) -> int:
+        return int(self.node_counts.shape[0])
+
+
+def concatenate(graphs: Sequence[CompactGraph]) -> GraphArrays:
+    """The graphs' arrays end to end (the only per-graph Python work of packing)."""
     num_graphs = len(graphs)
-    relations = contract.RELATIONS
     node_counts = np.fromiter((g.nodes.shape[0] for g in graphs), np.int64, num_graphs)
     edge_counts = np.fromiter((g.edges.shape[0] for g in graphs), np.int64, num_graphs)
     # The empty leading arrays make a batch of no graphs (or no edges) work without a special case.
     nodes = np.concatenate([_NO_NODES, *(g.nodes for g in graphs)])
     edges = np.concatenate([_NO_EDGES, *(g.edges.view(_EDGE_RECORD) for g in graphs)]).view(EDGE_DTYPE)
+    omegas = np.fromiter((g.omega for g in graphs), np.float32, num_graphs)
+    return GraphArrays(nodes, edges, node_counts, edge_counts, omegas)
+
+
+def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
+    """Concatenate graphs (already validated: `CompactGraph.validate`) into one PackedBatch.
+
+    Graphs with no nodes are allowed.
+    """
+    return pack_arrays(concatenate(graphs))
+
+
+def pack_arrays(arrays: GraphArrays) -> PackedBatch:
+    """Build the PackedBatch of concatenated graphs: pure numpy over the whole batch, no per-graph loop (it runs
+    twice per training step, s and s')."""
+    num_graphs = arrays.num_graphs
+    relations = contract.RELATIONS
+    nodes, edges, node_counts, edge_counts = arrays.nodes, arrays.edges, arrays.node_counts, arrays.edge_counts
     num_nodes, num_edges = nodes.shape[0], edges.shape[0]
     node_offsets = np.zeros(num_graphs + 1, np.int64)
     np.cumsum(node_counts, out=node_offsets[1:])
@@ -302,7 +338,7 @@ def pack(graphs: Sequence[CompactGraph]) -> PackedBatch:
                            CsrIndex(node_rows.offsets, node_rows.indices, inv_count, node_rows.shape))
     graph_broadcast = SparseMap(node_rows, graph_rows)
 
-    omega = np.fromiter((g.omega for g in graphs), np.float32, num_graphs).reshape(num_graphs, 1)
+    omega = np.ascontiguousarray(arrays.omegas, np.float32).reshape(num_graphs, 1)
     return PackedBatch(
         nodes=torch.from_numpy(nodes),
         graph_index=torch.from_numpy(graph_index),

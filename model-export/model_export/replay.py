@@ -28,8 +28,7 @@ import numpy as np
 import torch
 
 from model_export import contract
-from model_export.env import scalarise
-from model_export.graphs import EDGE_DTYPE, CompactGraph, PackedBatch, pack
+from model_export.graphs import EDGE_DTYPE, CompactGraph, GraphArrays, PackedBatch, concatenate, pack_arrays
 
 CAPACITY = 1_000_000
 """The reference's buffer size."""
@@ -52,6 +51,24 @@ class Batch:
     next_states: PackedBatch
     terminals: torch.Tensor
     omegas: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """A minibatch before packing: numpy arrays only, so that it pickles cheaply (a second learner process
+    receives its share of every minibatch this way, `learners.py`). Same meaning as `Batch`'s fields."""
+
+    states: GraphArrays
+    actions: np.ndarray  # [V] f32
+    rewards: np.ndarray  # [G] f32
+    next_states: GraphArrays
+    terminals: np.ndarray  # [G] f32
+    omegas: np.ndarray  # [G] f32
+
+    def to_batch(self) -> Batch:
+        return Batch(states=pack_arrays(self.states), actions=torch.from_numpy(self.actions),
+                     rewards=torch.from_numpy(self.rewards), next_states=pack_arrays(self.next_states),
+                     terminals=torch.from_numpy(self.terminals), omegas=torch.from_numpy(self.omegas))
 
 
 def _same_omega(a: float, b: float) -> bool:
@@ -115,27 +132,40 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
         """`batch_size` transitions drawn uniformly with replacement (as the reference's buffer does)."""
+        return self.batch(self.draw(batch_size, rng))
+
+    def draw(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """The slots `sample` would take (one draw from `rng`), for callers that split a minibatch."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty buffer")
-        indices = rng.integers(0, self._size, size=batch_size)
-        return self.batch(indices)
+        return rng.integers(0, self._size, size=batch_size)
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
         """The transitions at the given slots, packed (also used by tests to build a fixed batch)."""
+        return self.gather(indices).to_batch()
+
+    def gather(self, indices: Sequence[int] | np.ndarray) -> Transitions:
+        """The transitions at the given slots, unpacked.
+
+        Vectorised over the batch (it runs once per update): rewards, actions and flags come from the fixed
+        arrays by fancy indexing; only the graphs are collected one by one.
+        """
         indices = np.asarray(indices, np.int64)
-        states = [self._graph(self._states, i) for i in indices]
-        next_states = [self._graph(self._next_states, i) for i in indices]
-        actions = np.concatenate([self._actions[i, : g.num_nodes] for i, g in zip(indices, states)])
+        if indices.size and (int(indices.min()) < 0 or int(indices.max()) >= self._size):
+            bad = int(indices.min()) if int(indices.min()) < 0 else int(indices.max())
+            raise IndexError(f"slot {bad} holds no transition (size {self._size})")
+        slots = indices.tolist()
+        states = concatenate([self._states[i] for i in slots])
+        next_states = concatenate([self._next_states[i] for i in slots])
+        # Each row's first n entries are its actions (slot order); the mask keeps them, row by row.
+        actions = self._actions[indices][np.arange(contract.N_MAX) < states.node_counts[:, None]]
         omegas = self._omegas[indices]
-        rewards = [scalarise(vector, omega) for vector, omega in zip(self._rewards[indices], omegas.tolist())]
-        return Batch(
-            states=pack(states),
-            actions=torch.from_numpy(actions),
-            rewards=torch.as_tensor(rewards, dtype=torch.float32),
-            next_states=pack(next_states),
-            terminals=torch.from_numpy(self._terminals[indices].astype(np.float32)),
-            omegas=torch.as_tensor(omegas, dtype=torch.float32),
-        )
+        vectors = self._rewards[indices]
+        # scalarise's formula (env.py), operation for operation in float64, so the result is the same bits.
+        rewards = omegas * vectors[:, 0] + (1.0 - omegas) * vectors[:, 1] + vectors[:, 2]
+        return Transitions(states=states, actions=np.ascontiguousarray(actions), rewards=rewards.astype(np.float32),
+                           next_states=next_states, terminals=self._terminals[indices].astype(np.float32),
+                           omegas=omegas.astype(np.float32))
 
     def _graph(self, store: list[CompactGraph | None], index: int) -> CompactGraph:
         graph = store[int(index)]

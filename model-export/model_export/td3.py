@@ -26,12 +26,12 @@ a transition are conditioned on the one ω stored with it (see `replay.py`).
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from model_export import contract
@@ -66,6 +66,31 @@ class UpdateInfo:
     actor_loss: float | None
 
 
+Reduce = Callable[[torch.Tensor], None]
+"""Sums a flat f32 tensor over all learners in place, every learner getting the same bits (`learners.py`)."""
+
+
+class FlatGradients:
+    """A module's gradients as views into one flat buffer, with one more element for the loss.
+
+    Zeroing is one fill and summing over learners one reduction of the buffer; backward accumulates into the
+    views in place (they stay `.grad` for the optimizer and the norm clipping).
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        parameters = list(module.parameters())
+        size = sum(p.numel() for p in parameters)
+        self.buffer = torch.zeros(size + 1)
+        offset = 0
+        for parameter in parameters:
+            parameter.grad = self.buffer[offset: offset + parameter.numel()].view_as(parameter)
+            offset += parameter.numel()
+        self.loss = self.buffer[size:]
+
+    def zero(self) -> None:
+        self.buffer.zero_()
+
+
 def graph_sizes(batch: PackedBatch) -> torch.Tensor:
     """Vehicles per graph [G] (an empty graph has 0)."""
     return torch.bincount(batch.graph_index, minlength=batch.num_graphs)
@@ -98,6 +123,8 @@ class TD3:
         # of ~10 ops each, measured 2.7× slower for the critic's step.
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True)
+        self.critic_gradients = FlatGradients(self.critic)
+        self.actor_gradients = FlatGradients(self.actor)
         # Target policy smoothing noise has its own generator so that it is part of the checkpoint.
         self.noise_generator = torch.Generator().manual_seed(seed)
         self.critic_updates = 0
@@ -112,12 +139,20 @@ class TD3:
             action = action + rng.normal(0.0, self.config.exploration_noise, size=action.shape)
         return np.clip(action, self.a_min, self.a_max).astype(np.float32)
 
-    def td_target(self, batch: Batch) -> torch.Tensor:
-        """y [G] = r + γ·(1 − d)·min(Q1', Q2')(s', clip(π'(s') + clipped noise)); draws the smoothing noise."""
+    def target_noise(self, num_nodes: int) -> torch.Tensor:
+        """The target policy smoothing noise ε ~ N(0, σ²) for `num_nodes` next-state vehicles, unclipped."""
+        return torch.randn(num_nodes, generator=self.noise_generator) * self.config.policy_noise
+
+    def td_target(self, batch: Batch, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """y [G] = r + γ·(1 − d)·min(Q1', Q2')(s', clip(π'(s') + clipped noise)); draws the smoothing noise
+        unless given (a learner of several gets its share of one draw for the whole minibatch)."""
         cfg = self.config
         with torch.no_grad():
             next_policy = self.actor_target.forward_packed(batch.next_states)
-            noise = torch.randn(next_policy.shape, generator=self.noise_generator) * cfg.policy_noise
+            if noise is None:
+                noise = self.target_noise(next_policy.shape[0])
+            if tuple(noise.shape) != tuple(next_policy.shape):
+                raise ValueError(f"noise: expected shape {list(next_policy.shape)}, got {list(noise.shape)}")
             next_actions = (next_policy + noise.clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(self.a_min, self.a_max)
             next_q1, next_q2 = self.critic_target(batch.next_states, next_actions)
             # V(s') = 0 where s' has no vehicle (terminal-like): nothing is left to control until traffic
@@ -126,31 +161,47 @@ class TD3:
             bootstrap = (1.0 - batch.terminals) * (graph_sizes(batch.next_states) > 0).float()
             return batch.rewards + cfg.gamma * bootstrap * torch.min(next_q1, next_q2)
 
-    def update(self, batch: Batch) -> UpdateInfo:
-        """One critic step, and every `policy_delay`-th call also one actor step and the target updates."""
+    def update(self, batch: Batch, *, minibatch_size: int | None = None, noise: torch.Tensor | None = None,
+               reduce: Reduce | None = None) -> UpdateInfo:
+        """One critic step, and every `policy_delay`-th call also one actor step and the target updates.
+
+        A lone learner passes the whole minibatch. Several learners (`learners.py`) each pass their share of it
+        with the minibatch's size, their share of its smoothing noise and a `reduce` that sums over learners:
+        losses are sums over the share divided by the minibatch size, so the summed gradients, the clipping and
+        the optimizer steps are those of the whole minibatch, and every learner keeps the same parameters.
+        """
         cfg = self.config
-        target_q = self.td_target(batch)
+        size = batch.states.num_graphs if minibatch_size is None else minibatch_size
+        target_q = self.td_target(batch, noise)
         q1, q2 = self.critic(batch.states, batch.actions)
-        critic_loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
-        self.critic_optimizer.zero_grad()
-        critic_loss.backward()
+        critic_loss = ((q1 - target_q).square().sum() + (q2 - target_q).square().sum()) / size
+        self._step(critic_loss, self.critic_gradients, reduce)
         torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.critic_grad_norm, foreach=True)
         self.critic_optimizer.step()
+        critic_loss_value = self.critic_gradients.loss.item()
         self.critic_updates += 1
 
         actor_loss_value: float | None = None
         if self.critic_updates % cfg.policy_delay == 0:
             # Only the actor's parameters get gradients here: freezing the critic saves its weight gradients.
             self.critic.requires_grad_(False)
-            actor_loss = -self.critic.q1(batch.states, self.actor.forward_packed(batch.states)).mean()
-            self.actor_optimizer.zero_grad()
-            actor_loss.backward()
+            actor_loss = -self.critic.q1(batch.states, self.actor.forward_packed(batch.states)).sum() / size
+            self._step(actor_loss, self.actor_gradients, reduce)
             self.actor_optimizer.step()
             self.critic.requires_grad_(True)
             soft_update(self.critic_target, self.critic, cfg.tau)
             soft_update(self.actor_target, self.actor, cfg.tau)
-            actor_loss_value = actor_loss.item()
-        return UpdateInfo(critic_loss.item(), actor_loss_value)
+            actor_loss_value = self.actor_gradients.loss.item()
+        return UpdateInfo(critic_loss_value, actor_loss_value)
+
+    @staticmethod
+    def _step(loss: torch.Tensor, gradients: FlatGradients, reduce: Reduce | None) -> None:
+        """Gradients (and the loss value) of this learner's share, summed over learners."""
+        gradients.zero()
+        loss.backward()
+        gradients.loss.copy_(loss.detach())
+        if reduce is not None:
+            reduce(gradients.buffer)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything an update depends on (networks, targets, optimizers, noise generator, counter).

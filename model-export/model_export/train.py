@@ -3,7 +3,7 @@
     python -m model_export.train --scenario paper|reference --steps 300000 --seed S [--out runs/<scenario>/seed<S>]
         [--resume] [--harness PATH] [--start-steps 25000] [--batch-size 256] [--eval-every 5000]
         [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
-        [--episode-duration 0] [--shield off|on] [--threads 1]
+        [--episode-duration 0] [--shield off|on] [--threads 1] [--learners 1]
 
 The loop, top to bottom:
 
@@ -11,7 +11,7 @@ The loop, top to bottom:
   (seed, episode index) and is logged (`episodes.csv`), so every SUMO run can be repeated;
 - the first `--start-steps` steps act uniformly at random, later ones with π(s) + N(0, 0.5²), clipped;
 - every transition with at least one vehicle goes to the replay buffer with its ω; after the start steps, one
-  TD3 update per environment step;
+  TD3 update per environment step (with `--learners 2` shared by two processes, `learners.py`);
 - evaluation at step 0 and at the end of the first episode after each multiple of `--eval-every`: the actor is
   exported to ONNX (the export's own trace and checks) and evaluated by `sim-harness eval` over an ω sweep with
   the shield off, i.e. by the RSU's own runtime, exactly as a shipped model would be;
@@ -27,14 +27,11 @@ Outputs in `--out`: `training.csv` (one row per evaluation), `episodes.csv`, `be
 `checkpoint/`, `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written
 atomically.
 
-Cost (reference scenario, release harness): on the 2-core AVX2 VM of 2026-12-17, 20 steps/s once updates start
-(one thread; the update alone 41 ms, 34 ms with `--threads 2` on an idle machine), an evaluation with the
-defaults 18 s; 300 000 steps project to ~4.5 h. Earlier, on an AVX-512 VM, ~31 steps/s and ~2.7 h. The update's
-matrix products alone are 0.76 GFLOP on average (torch's FLOP counter: twin critic forward and backward, both
-targets, the actor every second update), i.e. ≥ 1.06 h per 300k updates at this machine's measured single-core
-matmul rate (~60 GFLOP/s); the rest is per-op overhead of eager torch on graphs of a few vehicles
-(`python -m model_export.bench_networks`). The paper scenario's ~20-vehicle graphs make it 4.9 GFLOP per
-update: ≥ 6.9 h per 300k updates on one core at that rate, ≥ 3.4 h on both.
+Cost (reference scenario, release harness, 2-core AVX2 VM of 2026-12-17, `--eval-sumo libsumo`): ~1 min for
+the 25 000 random steps, then 23.7 steps/s with one learner and 24.8 with `--learners 2` (evaluations of ~4 s
+included), so 300 000 steps take ~3.1 h. The update is bound by eager torch's per-op cost (~6–7 ms fixed per
+update) and 0.76 GFLOP of matrix products per update (paper scenario: 4.9 GFLOP, where two learners gain 1.9×);
+details and the benchmark in model-export/README.md (`python -m model_export.bench_networks`).
 """
 
 from __future__ import annotations
@@ -50,7 +47,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,6 +57,7 @@ import torch
 
 from model_export import contract, export
 from model_export.env import IntersectionEnv, scalarise, to_graph
+from model_export.learners import ParallelLearners
 from model_export.networks import Actor
 from model_export.replay import ReplayBuffer
 from model_export.scenes import random_scene
@@ -114,16 +112,22 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (1 when runs share the machine; 2 for a lone run on 2 cores: a TD3 "
                              "update measured 41 -> 34 ms)")
+    parser.add_argument("--learners", type=int, default=1,
+                        help="processes sharing each TD3 update (data-parallel, model_export.learners): 2 for a "
+                             "lone run on 2 cores; the same minibatches and noise, equal up to float rounding")
     parser.add_argument("--shield", choices=("on", "off"), default="off",
                         help="safety shield while training (off: the policy learns from its own collisions)")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = Path("runs") / args.scenario / f"seed{args.seed}"
-    for name in ("steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs", "threads"):
+    for name in ("steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs", "threads",
+                 "learners"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive")
     if args.start_steps < 0:
         parser.error("--start-steps must not be negative")
+    if args.batch_size < args.learners:
+        parser.error(f"--batch-size {args.batch_size} is smaller than --learners {args.learners}")
     return args
 
 
@@ -337,7 +341,12 @@ def train(args: argparse.Namespace) -> RunState:
     def wall_s() -> float:
         return wall_before + time.perf_counter() - process_start
 
+    # Started after a resume has loaded the agent: the other learners begin as copies of it.
+    learners = ParallelLearners(agent, args.learners, args.threads) if args.learners > 1 else None
+
     def evaluate_and_checkpoint() -> None:
+        if learners is not None:
+            learners.check_in_step()  # a learner out of step would make the checkpoint a lie
         result = evaluate(agent, run.step, args, harness)
         is_best = run.best is None or result.rank() < EvalResult(**run.best).rank()
         if is_best:
@@ -363,79 +372,90 @@ def train(args: argparse.Namespace) -> RunState:
         write_logs(out, run)
         save_checkpoint(out, args, agent, buffer, rng, run, wall_s())
 
-    if not args.resume:
-        evaluate_and_checkpoint()  # step 0: the untrained policy
-
-    env = IntersectionEnv(scenario=args.scenario, duration_s=args.episode_duration, shield=args.shield == "on",
-                          harness=str(harness), work_dir=str(out / "env"))
-    a_min, a_max = agent.a_min, agent.a_max
-    last_progress = time.perf_counter()
-    steps_at_progress = run.step
+    env: IntersectionEnv | None = None
     try:
-        while run.step < args.steps:
-            # ---- one episode: one ω, one scenario seed ----
-            omega = float(np.float32(rng.uniform(0.0, 1.0)))  # as the harness will hold it (f32)
-            seed = episode_seed(args.seed, run.episodes)
-            observation, info = env.reset(seed=seed, options={"omega": omega})
-            state = to_graph(observation)
-            totals = np.zeros(3)
-            episode_return, collisions, arrivals, start_step = 0.0, 0, 0, run.step
-            done = False
-            while not done:
-                n = state.num_nodes
-                if run.step < args.start_steps:
-                    actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
-                else:
-                    actions = agent.act(state, rng)
-                full = np.zeros(contract.N_MAX, np.float32)  # the env's action space: one value per slot
-                full[:n] = actions
-                observation, reward, terminated, truncated, info = env.step(full)
-                next_state = to_graph(observation)
-                if n > 0:  # with no vehicle there was no decision to learn from
-                    buffer.add(state, actions, reward, omega, next_state, terminated)
-                run.step += 1
-                if run.step > args.start_steps and len(buffer) > 0:
-                    update = agent.update(buffer.sample(args.batch_size, rng))
-                    run.critic_loss_sum += update.critic_loss
-                    run.critic_loss_count += 1
-                    if update.actor_loss is not None:
-                        run.actor_loss_sum += update.actor_loss
-                        run.actor_loss_count += 1
-                totals += reward
-                episode_return += float(scalarise(reward, omega))
-                collisions += int(info["collisions"])
-                arrivals += int(info["arrivals"])
-                state = next_state
-                done = terminated or truncated
-
-                now = time.perf_counter()
-                if now - last_progress >= PROGRESS_EVERY_S:
-                    rate = (run.step - steps_at_progress) / (now - last_progress)
-                    last = run.training_rows[-1] if run.training_rows else None
-                    last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
-                                 f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
-                    print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s, episodes {run.episodes}, "
-                          f"buffer {len(buffer)}; {last_text}", file=sys.stderr)
-                    last_progress, steps_at_progress = now, run.step
-
-            run.episodes += 1
-            run.episode_rows.append({
-                "episode": run.episodes - 1, "start_step": start_step, "steps": run.step - start_step, "seed": seed,
-                "sumo_seed": int(info["sumo_seed"]), "omega": omega, "return": episode_return,
-                # Plain Python numbers: the checkpoint carries these rows and loads weights-only.
-                "r_eff": float(totals[0]), "r_env": float(totals[1]), "r_saf": float(totals[2]),
-                "collisions": collisions, "arrivals": arrivals, "terminated": int(terminated),
-            })
-            # ---- at an episode end: evaluate when due, checkpoint at the end of the run ----
-            if run.step >= run.next_eval:
-                evaluate_and_checkpoint()
-            elif run.step >= args.steps:
-                checkpoint()
+        if not args.resume:
+            evaluate_and_checkpoint()  # step 0: the untrained policy
+        env = IntersectionEnv(scenario=args.scenario, duration_s=args.episode_duration, shield=args.shield == "on",
+                              harness=str(harness), work_dir=str(out / "env"))
+        run_episodes(args, agent, env, rng, buffer, run, learners, evaluate_and_checkpoint, checkpoint)
     finally:
-        env.close()
+        if env is not None:
+            env.close()
+        if learners is not None:
+            learners.close()
     print(f"[train] done: {run.step} steps, {run.episodes} episodes, {wall_s():.0f} s; best "
           f"{run.best}", file=sys.stderr)
     return run
+
+
+def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng: np.random.Generator,
+                 buffer: ReplayBuffer, run: RunState, learners: ParallelLearners | None,
+                 evaluate_and_checkpoint: Callable[[], None], checkpoint: Callable[[], None]) -> None:
+    """Episodes until `args.steps`: acting, storing, one update per step after the start steps, evaluations."""
+    a_min, a_max = agent.a_min, agent.a_max
+    last_progress = time.perf_counter()
+    steps_at_progress = run.step
+    while run.step < args.steps:
+        # ---- one episode: one ω, one scenario seed ----
+        omega = float(np.float32(rng.uniform(0.0, 1.0)))  # as the harness will hold it (f32)
+        seed = episode_seed(args.seed, run.episodes)
+        observation, info = env.reset(seed=seed, options={"omega": omega})
+        state = to_graph(observation)
+        totals = np.zeros(3)
+        episode_return, collisions, arrivals, start_step = 0.0, 0, 0, run.step
+        done = False
+        while not done:
+            n = state.num_nodes
+            if run.step < args.start_steps:
+                actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
+            else:
+                actions = agent.act(state, rng)
+            full = np.zeros(contract.N_MAX, np.float32)  # the env's action space: one value per slot
+            full[:n] = actions
+            observation, reward, terminated, truncated, info = env.step(full)
+            next_state = to_graph(observation)
+            if n > 0:  # with no vehicle there was no decision to learn from
+                buffer.add(state, actions, reward, omega, next_state, terminated)
+            run.step += 1
+            if run.step > args.start_steps and len(buffer) > 0:
+                update = (learners.update(buffer, args.batch_size, rng) if learners is not None
+                          else agent.update(buffer.sample(args.batch_size, rng)))
+                run.critic_loss_sum += update.critic_loss
+                run.critic_loss_count += 1
+                if update.actor_loss is not None:
+                    run.actor_loss_sum += update.actor_loss
+                    run.actor_loss_count += 1
+            totals += reward
+            episode_return += float(scalarise(reward, omega))
+            collisions += int(info["collisions"])
+            arrivals += int(info["arrivals"])
+            state = next_state
+            done = terminated or truncated
+
+            now = time.perf_counter()
+            if now - last_progress >= PROGRESS_EVERY_S:
+                rate = (run.step - steps_at_progress) / (now - last_progress)
+                last = run.training_rows[-1] if run.training_rows else None
+                last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
+                             f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
+                print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s, episodes {run.episodes}, "
+                      f"buffer {len(buffer)}; {last_text}", file=sys.stderr)
+                last_progress, steps_at_progress = now, run.step
+
+        run.episodes += 1
+        run.episode_rows.append({
+            "episode": run.episodes - 1, "start_step": start_step, "steps": run.step - start_step, "seed": seed,
+            "sumo_seed": int(info["sumo_seed"]), "omega": omega, "return": episode_return,
+            # Plain Python numbers: the checkpoint carries these rows and loads weights-only.
+            "r_eff": float(totals[0]), "r_env": float(totals[1]), "r_saf": float(totals[2]),
+            "collisions": collisions, "arrivals": arrivals, "terminated": int(terminated),
+        })
+        # ---- at an episode end: evaluate when due, checkpoint at the end of the run ----
+        if run.step >= run.next_eval:
+            evaluate_and_checkpoint()
+        elif run.step >= args.steps:
+            checkpoint()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -116,6 +116,20 @@ def test_resumed_run_equals_an_uninterrupted_one(straight: Path, tmp_path: Path)
     assert (tmp_path / "best.onnx").read_bytes() == (straight / "best.onnx").read_bytes()
 
 
+def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> None:
+    """With --learners 2 every update is shared by a second process; the run stays reproducible and resumable
+    (the learners restart as copies of the checkpoint's agent)."""
+    uninterrupted = run(tmp_path / "straight", 300, "--learners", "2")
+    run(tmp_path / "resumed", 150, "--learners", "2")
+    resumed = run(tmp_path / "resumed", 300, "--learners", "2", "--resume")
+    assert resumed.step == uninterrupted.step and resumed.episodes == uninterrupted.episodes
+    straight_actor = torch.load(tmp_path / "straight" / "actor.pt", weights_only=True)
+    resumed_actor = torch.load(tmp_path / "resumed" / "actor.pt", weights_only=True)
+    for name, tensor in straight_actor.items():
+        assert torch.equal(tensor, resumed_actor[name]), name
+    assert read_csv(tmp_path / "resumed" / "episodes.csv") == read_csv(tmp_path / "straight" / "episodes.csv")
+
+
 def test_resume_refuses_other_settings(straight: Path) -> None:
     with pytest.raises(train.TrainError, match="settings other than the checkpoint"):
         train.train(train.parse_args([*COMMON[:-2], "--episode-duration", "20", "--steps", "600",

@@ -1,0 +1,249 @@
+"""Data-parallel TD3: one update's minibatch split over learner processes, their gradients summed.
+
+Why processes: on the 2-core machine a TD3 update on reference-scenario graphs is bound by eager torch's per-op
+cost and by small matrix products that torch's intra-op threads do not speed up (an update measured no faster
+with 2 threads than with 1, its small element-wise ops slower), and Python threads serialise on the GIL (two
+half-batch backward passes in two threads: no gain). Two processes with one thread each and half the minibatch
+each do run in parallel.
+
+How, for `learners` processes (this one is learner 0 and owns the agent the trainer uses):
+
+- learner 0 draws the minibatch's slots and the target-policy smoothing noise exactly as a lone learner does
+  (same generators, same order), keeps the first share and sends each other learner its share as numpy arrays
+  (`replay.Transitions`) with its slice of the noise;
+- every learner runs `TD3.update` on its share with the whole minibatch's size and a `reduce` that sums the flat
+  gradient buffer (`td3.FlatGradients`) over the learners through shared memory: each writes its row, all meet
+  at a barrier (pipes), each sums the rows with the same operation, so every learner gets the same bits, takes
+  the same optimizer step and keeps the same parameters (checked: `check_in_step`);
+- the shared rows alternate between two sets (reduction k uses set k mod 2): a learner writes set k mod 2 only
+  after barrier k − 1, which nobody passes before every learner has read reduction k − 2 out of that set.
+
+The result equals one learner's update on the whole minibatch up to float rounding (the sum is split), which
+`tests/test_learners.py` checks; a run is reproducible for a given number of learners.
+A learner that dies or stops answering is reported (`LearnerError`), never waited for forever.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import traceback
+from dataclasses import asdict
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+import torch
+import torch.multiprocessing
+
+from model_export.replay import ReplayBuffer, Transitions
+from model_export.td3 import TD3, TD3Config, UpdateInfo
+
+BARRIER_TIMEOUT_S = 300.0
+"""How long a learner waits for the others inside one update (a paper-scenario update takes ~0.2 s)."""
+START_TIMEOUT_S = 300.0
+"""How long the trainer waits for a new learner process to import torch and load the agent."""
+
+
+class LearnerError(RuntimeError):
+    """A learner process failed, exited or stopped answering; the message says which and why."""
+
+
+def parameter_digest(agent: TD3) -> str:
+    """A hash of every network parameter (actor, critic and both targets): equal learners give equal digests."""
+    digest = hashlib.blake2b(digest_size=16)
+    for module in (agent.actor, agent.critic, agent.actor_target, agent.critic_target):
+        for parameter in module.parameters():
+            digest.update(parameter.detach().numpy().tobytes())
+    return digest.hexdigest()
+
+
+class _SharedSum:
+    """The `reduce` of one learner: sum a flat tensor over all learners through shared memory (module docs)."""
+
+    def __init__(self, rank: int, rows: torch.Tensor, links: list[Connection], describe: Any) -> None:
+        self.rank = rank
+        self.rows = rows  # [2 sets, learners, capacity] f32, shared
+        self.links = links  # learner 0: one sync pipe per other learner; others: the pipe to learner 0
+        self.describe = describe  # () -> str: why a peer is gone, for the error message
+        self.count = 0
+
+    def __call__(self, flat: torch.Tensor) -> None:
+        rows = self.rows[self.count % 2, :, : flat.numel()]
+        self.count += 1
+        rows[self.rank].copy_(flat)
+        self._barrier()
+        torch.sum(rows, dim=0, out=flat)
+
+    def _receive(self, link: Connection) -> None:
+        if not link.poll(BARRIER_TIMEOUT_S):
+            raise LearnerError(f"learner {self.rank}: no word from the other learners in {BARRIER_TIMEOUT_S:.0f} s "
+                               f"within an update; {self.describe()}")
+        try:
+            link.recv_bytes()
+        except (EOFError, OSError):
+            raise LearnerError(f"learner {self.rank}: another learner has gone within an update; "
+                               f"{self.describe()}") from None
+
+    def _barrier(self) -> None:
+        # Star-shaped: the others report to learner 0, which releases them once all have arrived.
+        if self.rank == 0:
+            for link in self.links:
+                self._receive(link)
+            for link in self.links:
+                link.send_bytes(b"g")
+        else:
+            self.links[0].send_bytes(b"a")
+            self._receive(self.links[0])
+
+
+def _learner_main(rank: int, control: Connection, sync: Connection, rows: torch.Tensor, config: dict[str, Any],
+                  bounds: tuple[float, float], threads: int, state: dict[str, Any]) -> None:
+    """A learner process other than 0: an equal agent, then one update per message until told to stop."""
+    try:
+        torch.set_num_threads(threads)
+        agent = TD3(TD3Config(**config), a_min=bounds[0], a_max=bounds[1])
+        agent.load_state_dict(state)
+        reduce = _SharedSum(rank, rows, [sync], lambda: "learner 0 (the trainer) has stopped")
+        control.send(("ready", parameter_digest(agent)))
+        while True:
+            try:
+                message = control.recv()
+            except EOFError:  # the trainer has gone: nothing left to do
+                return
+            if message[0] == "update":
+                _, transitions, noise, minibatch_size = message
+                agent.update(transitions.to_batch(), minibatch_size=minibatch_size, noise=torch.from_numpy(noise),
+                             reduce=reduce)
+            elif message[0] == "digest":
+                control.send(("digest", parameter_digest(agent)))
+            elif message[0] == "stop":
+                return
+            else:
+                raise ValueError(f"unknown message {message[0]!r}")
+    except BaseException:  # reported to the trainer, which raises it; the process then ends
+        try:
+            control.send(("error", traceback.format_exc()))
+        except (BrokenPipeError, OSError):
+            pass
+
+
+class ParallelLearners:
+    """`learners` processes sharing every TD3 update of `agent` (this process is learner 0; see module docs).
+
+    Use as a context manager, or call `close`; `update` replaces `agent.update(buffer.sample(...))`.
+    """
+
+    def __init__(self, agent: TD3, learners: int, threads: int = 1) -> None:
+        if learners < 2:
+            raise ValueError(f"ParallelLearners needs at least 2 learners, got {learners}")
+        self.agent = agent
+        self.learners = learners
+        capacity = max(agent.critic_gradients.buffer.numel(), agent.actor_gradients.buffer.numel())
+        self._rows = torch.zeros(2, learners, capacity).share_memory_()
+        context = torch.multiprocessing.get_context("spawn")
+        self._controls: list[Connection] = []
+        self._syncs: list[Connection] = []
+        self._processes: list[Any] = []
+        state = agent.state_dict()
+        try:
+            for rank in range(1, learners):
+                control, control_child = context.Pipe()
+                sync, sync_child = context.Pipe()
+                process = context.Process(
+                    target=_learner_main, name=f"td3-learner-{rank}", daemon=True,
+                    args=(rank, control_child, sync_child, self._rows, asdict(agent.config),
+                          (agent.a_min, agent.a_max), threads, state))
+                process.start()
+                control_child.close()
+                sync_child.close()
+                self._controls.append(control)
+                self._syncs.append(sync)
+                self._processes.append(process)
+            own = parameter_digest(agent)
+            for rank, control in enumerate(self._controls, start=1):
+                reply = self._reply(rank, control, START_TIMEOUT_S, "starting")
+                if reply != ("ready", own):
+                    raise LearnerError(f"learner {rank} started with other parameters than learner 0")
+        except BaseException:
+            self.close()
+            raise
+        self._reduce = _SharedSum(0, self._rows, self._syncs, self._describe)
+
+    def _describe(self) -> str:
+        """What the other learners report or their exit codes (for error messages)."""
+        parts = []
+        for rank, (control, process) in enumerate(zip(self._controls, self._processes), start=1):
+            reason = None
+            try:
+                if control.poll(0):
+                    message = control.recv()
+                    if message[0] == "error":
+                        reason = f"failed:\n{message[1]}"
+            except (EOFError, OSError):
+                pass
+            if reason is None:
+                reason = "running" if process.is_alive() else f"exited with code {process.exitcode}"
+            parts.append(f"learner {rank} {reason}")
+        return "; ".join(parts)
+
+    def _reply(self, rank: int, control: Connection, timeout_s: float, doing: str) -> tuple[Any, ...]:
+        if not control.poll(timeout_s):
+            raise LearnerError(f"learner {rank}: no answer in {timeout_s:.0f} s while {doing}; {self._describe()}")
+        try:
+            message = control.recv()
+        except (EOFError, OSError):
+            raise LearnerError(f"learner {rank} has gone while {doing}; {self._describe()}") from None
+        if message[0] == "error":
+            raise LearnerError(f"learner {rank} failed while {doing}:\n{message[1]}")
+        return tuple(message)
+
+    def shares(self, indices: np.ndarray) -> list[np.ndarray]:
+        """The minibatch's slots per learner: contiguous, as equal as possible, learner 0 first."""
+        return np.array_split(indices, self.learners)
+
+    def update(self, buffer: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> UpdateInfo:
+        """One TD3 update on a minibatch drawn as `buffer.sample(batch_size, rng)` would draw it."""
+        if batch_size < self.learners:
+            raise ValueError(f"batch size {batch_size} is smaller than the number of learners ({self.learners})")
+        parts: list[Transitions] = [buffer.gather(share) for share in self.shares(buffer.draw(batch_size, rng))]
+        node_counts = [part.next_states.nodes.shape[0] for part in parts]
+        noise = self.agent.target_noise(sum(node_counts))  # one draw for the minibatch, as a lone learner's
+        noise_parts = noise.split(node_counts)
+        for rank, control in enumerate(self._controls, start=1):
+            try:
+                control.send(("update", parts[rank], noise_parts[rank].numpy(), batch_size))
+            except (BrokenPipeError, OSError):
+                raise LearnerError(f"learner {rank} has gone; {self._describe()}") from None
+        return self.agent.update(parts[0].to_batch(), minibatch_size=batch_size, noise=noise_parts[0],
+                                 reduce=self._reduce)
+
+    def check_in_step(self) -> None:
+        """Raise LearnerError unless every learner holds exactly learner 0's parameters."""
+        own = parameter_digest(self.agent)
+        for rank, control in enumerate(self._controls, start=1):
+            control.send(("digest",))
+            reply = self._reply(rank, control, BARRIER_TIMEOUT_S, "comparing parameters")
+            if reply != ("digest", own):
+                raise LearnerError(f"learner {rank}'s parameters differ from learner 0's")
+
+    def close(self) -> None:
+        """Stop the other learners (idempotent)."""
+        for control in self._controls:
+            try:
+                control.send(("stop",))
+            except (BrokenPipeError, OSError):
+                pass
+        for process in self._processes:
+            process.join(timeout=10)
+            if process.is_alive():
+                process.terminate()
+                process.join(timeout=10)
+        for link in (*self._controls, *self._syncs):
+            link.close()
+        self._controls, self._syncs, self._processes = [], [], []
+
+    def __enter__(self) -> ParallelLearners:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

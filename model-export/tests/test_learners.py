@@ -1,0 +1,85 @@
+"""Data-parallel learners (model_export.learners): the same update as one learner, in step, failures reported."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model_export.learners import LearnerError, ParallelLearners
+from model_export.replay import ReplayBuffer
+from model_export.td3 import TD3
+
+from tests.test_td3 import fill, one_torch_thread, small_config  # noqa: F401  (the fixture applies here too)
+
+
+@pytest.fixture
+def buffer() -> ReplayBuffer:
+    buffer = ReplayBuffer(2000)
+    fill(buffer, np.random.default_rng(5), 400)
+    return buffer
+
+
+def test_two_learners_give_one_learners_update(buffer: ReplayBuffer) -> None:
+    """Same minibatches, same noise, gradients summed across processes: equal up to float rounding, for the
+    critic-only and the delayed actor updates alike, and the learners stay bit-identical to each other."""
+    config = small_config()
+    lone, shared = TD3(config, seed=11), TD3(config, seed=11)
+    lone_rng, shared_rng = np.random.default_rng(3), np.random.default_rng(3)
+    with ParallelLearners(shared, learners=2) as learners:
+        for _ in range(4):
+            expected = lone.update(buffer.sample(config.batch_size, lone_rng))
+            got = learners.update(buffer, config.batch_size, shared_rng)
+            assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
+            # The gradients themselves (Adam would hide a gradient off by a constant factor in the parameters).
+            torch.testing.assert_close(shared.critic_gradients.buffer, lone.critic_gradients.buffer,
+                                       rtol=1e-4, atol=1e-7)
+            torch.testing.assert_close(shared.actor_gradients.buffer, lone.actor_gradients.buffer,
+                                       rtol=1e-4, atol=1e-7)
+            assert (got.actor_loss is None) == (expected.actor_loss is None)
+            if expected.actor_loss is not None:
+                assert got.actor_loss == pytest.approx(expected.actor_loss, rel=1e-5, abs=1e-7)
+        learners.check_in_step()
+    for module in ("actor", "critic", "actor_target", "critic_target"):
+        for a, b in zip(getattr(lone, module).parameters(), getattr(shared, module).parameters(), strict=True):
+            torch.testing.assert_close(b, a, rtol=0, atol=1e-5)
+    assert shared.critic_updates == lone.critic_updates == 4
+    # The minibatch draws and the smoothing noise came from the same generators in the same order.
+    assert shared_rng.integers(1 << 30) == lone_rng.integers(1 << 30)
+    assert torch.equal(shared.noise_generator.get_state(), lone.noise_generator.get_state())
+
+
+def test_an_odd_minibatch_splits_and_a_too_small_one_is_refused(buffer: ReplayBuffer) -> None:
+    config = small_config()
+    lone, shared = TD3(config, seed=2), TD3(config, seed=2)
+    with ParallelLearners(shared, learners=2) as learners:
+        assert [len(s) for s in learners.shares(np.arange(3))] == [2, 1]
+        expected = lone.update(buffer.sample(3, np.random.default_rng(0)))
+        got = learners.update(buffer, 3, np.random.default_rng(0))
+        assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
+        with pytest.raises(ValueError, match="smaller than the number of learners"):
+            learners.update(buffer, 1, np.random.default_rng(0))
+
+
+def test_a_learner_out_of_step_is_detected(buffer: ReplayBuffer) -> None:
+    agent = TD3(small_config(), seed=4)
+    with ParallelLearners(agent, learners=2) as learners:
+        learners.check_in_step()
+        with torch.no_grad():
+            next(agent.actor.parameters()).add_(1e-3)
+        with pytest.raises(LearnerError, match="differ"):
+            learners.check_in_step()
+
+
+def test_a_learner_that_dies_is_reported_not_waited_for(buffer: ReplayBuffer) -> None:
+    with ParallelLearners(TD3(small_config(), seed=4), learners=2) as learners:
+        worker = learners._processes[0]
+        worker.kill()
+        worker.join(10)
+        with pytest.raises(LearnerError, match=r"learner 1 (has gone|exited with code -9)"):
+            learners.update(buffer, 32, np.random.default_rng(0))
+
+
+def test_one_learner_is_not_a_parallel_setup() -> None:
+    with pytest.raises(ValueError, match="at least 2"):
+        ParallelLearners(TD3(small_config()), learners=1)
