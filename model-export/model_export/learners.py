@@ -228,6 +228,10 @@ class ParallelLearners:
 
     def close(self) -> None:
         """Stop the other learners (idempotent)."""
+        # Sync pipes first: a learner left waiting inside an update (this process failed in it) sees them close
+        # and ends at once instead of after the barrier timeout.
+        for sync in self._syncs:
+            sync.close()
         for control in self._controls:
             try:
                 control.send(("stop",))
@@ -238,8 +242,8 @@ class ParallelLearners:
             if process.is_alive():
                 process.terminate()
                 process.join(timeout=10)
-        for link in (*self._controls, *self._syncs):
-            link.close()
+        for control in self._controls:
+            control.close()
         self._controls, self._syncs, self._processes = [], [], []
 
     def __enter__(self) -> ParallelLearners:
