@@ -114,7 +114,7 @@ class CsrIndex:
         i.e. applies A to every head of a contiguous [heads, cols, K] tensor viewed as 2-d, without a copy."""
         rows, cols = self.shape
         # numpy on views of the index tensors: built once per batch and map, a few small arrays, where the same
-        # arithmetic as torch ops cost ~10 dispatches (~2 ms of every twin-critic update).
+        # arithmetic as torch ops cost ~10 dispatches per map, ~20 maps per twin-critic update.
         offsets_np, indices_np = self.offsets.numpy(), self.indices.numpy()
         nnz = indices_np.shape[0]
         shift = np.arange(heads, dtype=np.int64)[:, None]
