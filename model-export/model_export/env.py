@@ -109,7 +109,8 @@ class IntersectionEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
     empty slots are ignored, and non-finite entries make that vehicle plan locally (as a failed inference would).
     `omega=None` draws ω ~ U[0, 1] per episode from `np_random`; `reset(options={"omega": w})` overrides it for
     one episode. The SUMO seed is `reset`'s `seed` when given, else drawn from `np_random`, so an env seeded once
-    replays the same episodes.
+    replays the same episodes. `sumo="libsumo"` runs SUMO inside the harness (same traffic; needs a harness built
+    with `--features libsumo`).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -123,6 +124,7 @@ class IntersectionEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         harness: str | os.PathLike[str] | None = None,
         work_dir: str | os.PathLike[str] | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
+        sumo: str = "traci",
     ) -> None:
         if scenario not in SCENARIOS:
             raise ValueError(f"scenario {scenario!r}: expected one of {sorted(SCENARIOS)}")
@@ -133,7 +135,7 @@ class IntersectionEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         self.shield = bool(shield)
         self.omega = omega
         self.client = ServeClient(harness if harness is not None else default_harness(), work_dir=work_dir,
-                                  timeout_s=timeout_s)
+                                  timeout_s=timeout_s, sumo=sumo)
         ready = self.client.ready
         self.dt_s = ready.dt_s
         self.action_space = spaces.Box(ready.a_min, ready.a_max, (contract.N_MAX,), np.float32)

@@ -57,6 +57,8 @@ MAX_FRAME_LEN: Final[int] = 1 << 20
 DEFAULT_TIMEOUT_S: Final[float] = 120.0
 """Longest wait for one response; a `Reset` of the paper scenario (netconvert, SUMO start) takes seconds."""
 SCENARIOS: Final[dict[str, int]] = {"paper": 0, "reference": 1}
+SUMO_COUPLINGS: Final[tuple[str, ...]] = ("traci", "libsumo")
+"""The server's `--sumo` values: SUMO as its child over TraCI, or inside it through libsumo."""
 """Scenario name → `Reset.scenario` variant index."""
 CLOSE_TIMEOUT_S: Final[float] = 10.0
 """Longest wait for the server to exit after `Close` (it only closes SUMO) before it is killed."""
@@ -223,6 +225,8 @@ class ServeClient:
     `harness` is the sim-harness binary. The server runs with the repository root as its working directory, so
     that it finds SUMO in the project's `.venv` (SUMO_HOME and PATH are honoured too). `work_dir` holds each
     episode's scenario files and `sumo.log` (default: a temporary folder, deleted once the server has exited).
+    `sumo` is how the server runs SUMO: `"traci"` (a child process) or `"libsumo"` (inside the server, which
+    needs a harness built with `--features libsumo`).
     """
 
     def __init__(
@@ -230,6 +234,7 @@ class ServeClient:
         harness: str | os.PathLike[str],
         *,
         work_dir: str | os.PathLike[str] | None = None,
+        sumo: str = "traci",
         timeout_s: float = DEFAULT_TIMEOUT_S,
         a_min: float = contract.A_MIN,
         a_max: float = contract.A_MAX,
@@ -241,9 +246,12 @@ class ServeClient:
                                     "(build it with `cargo build --release -p sim-harness`)")
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        if sumo not in SUMO_COUPLINGS:
+            raise ValueError(f"sumo {sumo!r}: expected one of {list(SUMO_COUPLINGS)}")
         self.timeout_s = float(timeout_s)
         # `--a-min=-5.0`, one argument: a separate "-5.0" could be taken for a flag.
-        args = [str(harness.resolve()), "serve", "--stdio", f"--a-min={float(a_min)!r}", f"--a-max={float(a_max)!r}"]
+        args = [str(harness.resolve()), "serve", "--stdio", f"--a-min={float(a_min)!r}", f"--a-max={float(a_max)!r}",
+                f"--sumo={sumo}"]
         # Without a work_dir the client makes the temporary folder itself, not the server: a killed server could
         # not delete its own.
         self._temp_dir = tempfile.mkdtemp(prefix="sim-harness-serve-") if work_dir is None else None

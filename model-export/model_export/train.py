@@ -3,7 +3,8 @@
     python -m model_export.train --scenario paper|reference --steps 300000 --seed S [--out runs/<scenario>/seed<S>]
         [--resume] [--harness PATH] [--start-steps 25000] [--batch-size 256] [--eval-every 5000]
         [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
-        [--episode-duration 0] [--shield off|on] [--threads 1] [--learners 1]
+        [--episode-duration 0] [--shield off|on] [--threads 1] [--learners 1] [--eval-sumo traci|libsumo]
+        [--env-sumo traci|libsumo]
 
 The loop, top to bottom:
 
@@ -31,7 +32,9 @@ Cost (reference scenario, release harness, 2-core AVX2 VM of 2026-12-17, `--eval
 the 25 000 random steps, then 23.7 steps/s with one learner and 24.8 with `--learners 2` (evaluations of ~4 s
 included), so 300 000 steps take ~3.1 h. The update is bound by eager torch's per-op cost (~6–7 ms fixed per
 update) and 0.76 GFLOP of matrix products per update (paper scenario: 4.9 GFLOP, where two learners gain 1.9×);
-details and the benchmark in model-export/README.md (`python -m model_export.bench_networks`).
+details and the benchmark in model-export/README.md (`python -m model_export.bench_networks`). `training.csv`
+splits each interval's wall time into acting, `env.step` and learning (`act_s`, `env_s`, `learn_s`): learning
+is ~91 % of a step. `--env-sumo libsumo` trains the same run bit-identically, ~3 % faster.
 """
 
 from __future__ import annotations
@@ -74,7 +77,7 @@ EVAL_PARITY_TOLERANCE = 1e-4
 stopped a run at step 95k), and an evaluation is judged by the RSU runtime's own outputs anyway."""
 CHECKPOINT_VERSION = 1
 TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
-                    "critic_loss", "actor_loss", "updates", "eval_wall_s", "best")
+                    "critic_loss", "actor_loss", "updates", "eval_wall_s", "best", "act_s", "env_s", "learn_s")
 EPISODE_COLUMNS = ("episode", "start_step", "steps", "seed", "sumo_seed", "omega", "return", "r_eff", "r_env",
                    "r_saf", "collisions", "arrivals", "terminated")
 PROGRESS_EVERY_S = 30.0
@@ -107,6 +110,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         help="how the evaluation's harness runs SUMO (libsumo: in-process, one job at a time, "
                              "~10 ms instead of ~200 ms per episode start; needs a harness built with "
                              "--features libsumo; same results)")
+    parser.add_argument("--env-sumo", choices=("traci", "libsumo"), default="traci",
+                        help="how the training environment's harness (`sim-harness serve`) runs SUMO (libsumo: "
+                             "in-process, a faster step and episode start; needs a harness built with "
+                             "--features libsumo; same traffic)")
     parser.add_argument("--episode-duration", type=float, default=0.0,
                         help="simulated s per training episode (0: the scenario's own, paper 300, reference 100)")
     parser.add_argument("--threads", type=int, default=1,
@@ -240,6 +247,11 @@ class RunState:
     critic_loss_count: int = 0
     actor_loss_sum: float = 0.0
     actor_loss_count: int = 0
+    # Wall time since the last evaluation in the loop's three phases (training.csv's act_s, env_s, learn_s), so
+    # that where a run's time goes is measured in the run itself, not only by the benchmarks of its parts.
+    act_s: float = 0.0  # choosing the actions (the actor's forward pass, or the random start actions)
+    env_s: float = 0.0  # env.step: the harness stepping SUMO and sending the next graph
+    learn_s: float = 0.0  # storing the transition and the TD3 update (sampling, packing, every learner)
     training_rows: list[dict[str, Any]] = field(default_factory=list)
     episode_rows: list[dict[str, Any]] = field(default_factory=list)
 
@@ -360,8 +372,10 @@ def train(args: argparse.Namespace) -> RunState:
             "crash_steps": result.crash_steps, "critic_loss": mean_or_nan(run.critic_loss_sum, run.critic_loss_count),
             "actor_loss": mean_or_nan(run.actor_loss_sum, run.actor_loss_count), "updates": agent.critic_updates,
             "eval_wall_s": round(result.wall_s, 3), "best": int(is_best),
+            "act_s": round(run.act_s, 3), "env_s": round(run.env_s, 3), "learn_s": round(run.learn_s, 3),
         })
         run.critic_loss_sum, run.critic_loss_count, run.actor_loss_sum, run.actor_loss_count = 0.0, 0, 0.0, 0
+        run.act_s, run.env_s, run.learn_s = 0.0, 0.0, 0.0
         run.next_eval = (run.step // args.eval_every + 1) * args.eval_every
         print(f"[train] eval at step {run.step}: hypervolume {result.hypervolume:.4f}, front {result.front_size}, "
               f"collisions {result.collisions}{' (best)' if is_best else ''}, {result.wall_s:.1f} s",
@@ -377,7 +391,7 @@ def train(args: argparse.Namespace) -> RunState:
         if not args.resume:
             evaluate_and_checkpoint()  # step 0: the untrained policy
         env = IntersectionEnv(scenario=args.scenario, duration_s=args.episode_duration, shield=args.shield == "on",
-                              harness=str(harness), work_dir=str(out / "env"))
+                              harness=str(harness), work_dir=str(out / "env"), sumo=args.env_sumo)
         run_episodes(args, agent, env, rng, buffer, run, learners, evaluate_and_checkpoint, checkpoint)
     finally:
         if env is not None:
@@ -396,6 +410,7 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
     a_min, a_max = agent.a_min, agent.a_max
     last_progress = time.perf_counter()
     steps_at_progress = run.step
+    phases = np.zeros(3)  # act, env, learn seconds since the last progress line
     while run.step < args.steps:
         # ---- one episode: one ω, one scenario seed ----
         omega = float(np.float32(rng.uniform(0.0, 1.0)))  # as the harness will hold it (f32)
@@ -407,14 +422,17 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
         done = False
         while not done:
             n = state.num_nodes
+            started = time.perf_counter()
             if run.step < args.start_steps:
                 actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
             else:
                 actions = agent.act(state, rng)
             full = np.zeros(contract.N_MAX, np.float32)  # the env's action space: one value per slot
             full[:n] = actions
+            acted = time.perf_counter()
             observation, reward, terminated, truncated, info = env.step(full)
             next_state = to_graph(observation)
+            stepped = time.perf_counter()
             if n > 0:  # with no vehicle there was no decision to learn from
                 buffer.add(state, actions, reward, omega, next_state, terminated)
             run.step += 1
@@ -426,6 +444,11 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
                 if update.actor_loss is not None:
                     run.actor_loss_sum += update.actor_loss
                     run.actor_loss_count += 1
+            learned = time.perf_counter()
+            run.act_s += acted - started
+            run.env_s += stepped - acted
+            run.learn_s += learned - stepped
+            phases += (acted - started, stepped - acted, learned - stepped)
             totals += reward
             episode_return += float(scalarise(reward, omega))
             collisions += int(info["collisions"])
@@ -435,13 +458,17 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
 
             now = time.perf_counter()
             if now - last_progress >= PROGRESS_EVERY_S:
-                rate = (run.step - steps_at_progress) / (now - last_progress)
+                steps = run.step - steps_at_progress
+                rate = steps / (now - last_progress)
+                act_ms, env_ms, learn_ms = 1e3 * phases / max(steps, 1)
                 last = run.training_rows[-1] if run.training_rows else None
                 last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
                              f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
-                print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s, episodes {run.episodes}, "
+                print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s (per step: act {act_ms:.1f} ms, "
+                      f"env {env_ms:.1f} ms, learn {learn_ms:.1f} ms), episodes {run.episodes}, "
                       f"buffer {len(buffer)}; {last_text}", file=sys.stderr)
                 last_progress, steps_at_progress = now, run.step
+                phases[:] = 0.0
 
         run.episodes += 1
         run.episode_rows.append({

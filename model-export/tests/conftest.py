@@ -1,6 +1,8 @@
-"""Shared fixtures: a seeded actor and helpers to run it on `Scene`s."""
+"""Shared fixtures: a seeded actor and helpers to run it on `Scene`s, and torch on one thread."""
 
 from __future__ import annotations
+
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -9,6 +11,15 @@ import torch
 from model_export import contract
 from model_export.networks import Actor
 from model_export.scenes import Scene
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """As in training (train.py): on a shared 2-core machine, more threads oversubscribe and run 50× slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture

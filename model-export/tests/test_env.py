@@ -237,3 +237,9 @@ def test_missing_harness_says_how_to_build(monkeypatch: pytest.MonkeyPatch, tmp_
         default_harness()
     monkeypatch.setenv(HARNESS_ENV_VAR, str(HARNESS))
     assert default_harness() == HARNESS
+
+
+@needs_harness
+def test_unknown_sumo_coupling_is_refused_before_a_server_starts() -> None:
+    with pytest.raises(ValueError, match=r"sumo 'sumo-gui': expected one of \['traci', 'libsumo'\]"):
+        ServeClient(HARNESS, sumo="sumo-gui")

@@ -9,8 +9,9 @@ import torch
 from model_export.learners import LearnerError, ParallelLearners
 from model_export.replay import ReplayBuffer
 from model_export.td3 import TD3
+from tests.transitions import fill, small_config
 
-from tests.test_td3 import fill, one_torch_thread, small_config  # noqa: F401  (the fixture applies here too)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture

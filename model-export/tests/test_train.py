@@ -25,7 +25,7 @@ pytestmark = pytest.mark.skipif(not HARNESS.is_file(),
 COMMON = ["--scenario", "reference", "--seed", "3", "--harness", str(HARNESS), "--start-steps", "100",
           "--batch-size", "32", "--eval-every", "150", "--eval-omegas", "3", "--eval-episodes", "1",
           "--eval-jobs", "2", "--episode-duration", "10"]
-TIMING_COLUMNS = ("wall_s", "eval_wall_s")
+TIMING_COLUMNS = ("wall_s", "eval_wall_s", "act_s", "env_s", "learn_s")
 
 
 def run(out: Path, steps: int, *extra: str) -> train.RunState:
@@ -68,6 +68,14 @@ def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, t
     assert rows[0]["critic_loss"] == "nan" and float(rows[2]["critic_loss"]) > 0  # updates after step 100
     assert int(rows[2]["updates"]) == final - 100
     assert sum(int(r["best"]) for r in rows) >= 1 and rows[0]["best"] == "1"
+    # The phase times cover the interval since the previous evaluation: nothing before step 0, then positive
+    # parts that together fit inside the wall time between the two evaluations (which also holds episode resets
+    # and the evaluation itself).
+    phases = ("act_s", "env_s", "learn_s")
+    assert all(float(rows[0][p]) == 0.0 for p in phases)
+    for before, row in zip(rows, rows[1:]):
+        assert all(float(row[p]) > 0.0 for p in phases)
+        assert sum(float(row[p]) for p in phases) <= float(row["wall_s"]) - float(before["wall_s"])
 
     episodes = read_csv(straight / "episodes.csv")
     # An episode runs its 99 transitions unless a crash ends it, and then it is terminal.

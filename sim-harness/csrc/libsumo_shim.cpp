@@ -10,6 +10,10 @@
 
 #include <libsumo/libsumo.h>
 
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <cerrno>
 #include <cstdint>
 #include <cstring>
 #include <exception>
@@ -138,6 +142,23 @@ int rsu_sumo_step(const char** data, std::size_t* len) {
 }
 
 // Ends the simulation (SUMO writes and closes its outputs, e.g. tripinfo).
+// Points this process's descriptor 1 at its stderr and returns a new descriptor (close-on-exec) of what was
+// stdout, for a protocol spoken there: whatever SUMO, in this process, prints on stdout then lands in stderr
+// instead of inside a frame. -1 (errno set) on failure, with descriptor 1 unchanged.
+int rsu_divert_stdout_to_stderr() {
+    const int saved = fcntl(1, F_DUPFD_CLOEXEC, 3);
+    if (saved < 0) {
+        return -1;
+    }
+    if (dup2(2, 1) < 0) {
+        const int error = errno;
+        close(saved);
+        errno = error;
+        return -1;
+    }
+    return saved;
+}
+
 int rsu_sumo_close() {
     return guarded("closing SUMO", [] { libsumo::Simulation::close(); });
 }

@@ -31,6 +31,26 @@ unsafe extern "C" {
     fn rsu_sumo_set_lane_change_mode(id: *const c_char, len: usize, mode: c_int) -> c_int;
     fn rsu_sumo_step(data: *mut *const u8, len: *mut usize) -> c_int;
     fn rsu_sumo_close() -> c_int;
+    fn rsu_divert_stdout_to_stderr() -> c_int;
+}
+
+/// Sends whatever this process prints on stdout from now on to its stderr, and returns the original stdout.
+///
+/// For a protocol spoken on stdout (`serve --stdio`) while SUMO runs in this process: SUMO and the libraries it
+/// loads may write to stdout themselves, and one stray byte there would corrupt a frame. Call it before
+/// anything is written to stdout (Rust's `stdout()` buffer is flushed first, but its lock must not be held).
+pub fn divert_stdout() -> std::io::Result<std::fs::File> {
+    use std::io::Write;
+    use std::os::fd::FromRawFd;
+    std::io::stdout().flush()?;
+    // SAFETY: no arguments; the call only duplicates descriptors 1 and 2 of this process.
+    let fd = unsafe { rsu_divert_stdout_to_stderr() };
+    if fd < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    // SAFETY: `fd` was just created by the shim's fcntl(F_DUPFD_CLOEXEC) for this caller alone: it is open and
+    // nothing else owns or closes it.
+    Ok(unsafe { std::fs::File::from_raw_fd(fd) })
 }
 
 /// Set while a simulation is open in this process.

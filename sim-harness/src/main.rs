@@ -78,6 +78,15 @@ enum SumoCoupling {
     Libsumo,
 }
 
+impl SumoCoupling {
+    fn coupling(self) -> Coupling {
+        match self {
+            SumoCoupling::Traci => Coupling::Traci,
+            SumoCoupling::Libsumo => Coupling::Libsumo,
+        }
+    }
+}
+
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
 enum OnOff {
     On,
@@ -121,10 +130,7 @@ struct SimArgs {
 
 impl SimArgs {
     fn coupling(&self) -> Coupling {
-        match self.sumo {
-            SumoCoupling::Traci => Coupling::Traci,
-            SumoCoupling::Libsumo => Coupling::Libsumo,
-        }
+        self.sumo.coupling()
     }
 
     /// Checks `--duration` and `--demand` (each must be a positive number).
@@ -391,6 +397,11 @@ enum Command {
         /// Largest acceleration an action may advise, m/s² (the exported actor's `rsu.a_max`).
         #[arg(long, default_value_t = 5.0, allow_negative_numbers = true)]
         a_max: f32,
+        /// How to talk to SUMO, as for `run`: `traci` or `libsumo` (SUMO inside this process: a faster step and
+        /// episode start; needs a build with `--features libsumo`; whatever SUMO prints on stdout is sent to
+        /// stderr, away from the protocol).
+        #[arg(long, value_enum, default_value_t = SumoCoupling::Traci)]
+        sumo: SumoCoupling,
     },
 }
 
@@ -656,19 +667,21 @@ fn run(cli: Cli) -> Result<(), String> {
                 eprintln!("wrote {}", path.display());
             }
         }
-        Command::Serve { stdio, work_dir, a_min, a_max } => {
+        Command::Serve { stdio, work_dir, a_min, a_max, sumo } => {
             if !stdio {
                 return Err("serve: only --stdio is supported".into());
             }
             if !(a_min.is_finite() && a_max.is_finite() && a_min < 0.0 && a_max > 0.0) {
                 return Err(format!("serve: bounds [{a_min}, {a_max}] must be finite with a_min < 0 < a_max"));
             }
+            let coupling = sumo.coupling();
+            let output = serve_output(coupling)?;
             let temporary = work_dir.is_none();
             let work_dir = work_dir
                 .unwrap_or_else(|| std::env::temp_dir().join(format!("sim-harness-serve-{}", std::process::id())));
-            let options = sim_harness::serve::ServeOptions { work_dir: work_dir.clone(), a_min, a_max };
+            let options = sim_harness::serve::ServeOptions { work_dir: work_dir.clone(), a_min, a_max, coupling };
             let mut input = std::io::stdin().lock();
-            let mut output = std::io::BufWriter::new(std::io::stdout().lock());
+            let mut output = std::io::BufWriter::new(output);
             let served = sim_harness::serve::serve(&mut input, &mut output, &options);
             if temporary {
                 let _ = std::fs::remove_dir_all(&work_dir);
@@ -680,6 +693,22 @@ fn run(cli: Cli) -> Result<(), String> {
 }
 
 /// The `baselines` subcommand.
+/// Where `serve --stdio` writes its frames: stdout itself over TraCI (SUMO is a child with its own output), the
+/// original stdout with descriptor 1 sent to stderr when SUMO runs in this process (`libsumo::divert_stdout`).
+fn serve_output(coupling: Coupling) -> Result<Box<dyn std::io::Write>, String> {
+    match coupling {
+        Coupling::Traci => Ok(Box::new(std::io::stdout().lock())),
+        #[cfg(feature = "libsumo")]
+        Coupling::Libsumo => sim_harness::libsumo::divert_stdout()
+            .map(|file| Box::new(file) as Box<dyn std::io::Write>)
+            .map_err(|e| format!("serve: diverting stdout away from the protocol: {e}")),
+        #[cfg(not(feature = "libsumo"))]
+        Coupling::Libsumo => Err("serve: this sim-harness was built without libsumo: rebuild it with \
+                                  `--features libsumo`, or use the TraCI coupling (`--sumo traci`)"
+            .into()),
+    }
+}
+
 fn run_baselines(
     scenario: ScenarioName,
     duration: f64,

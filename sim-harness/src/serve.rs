@@ -103,6 +103,8 @@ pub struct ServeOptions {
     pub a_min: f32,
     /// See `a_min`.
     pub a_max: f32,
+    /// How each episode's SUMO runs (libsumo: in this process, one episode's simulation at a time).
+    pub coupling: Coupling,
 }
 
 enum Incoming {
@@ -239,7 +241,7 @@ impl<R: Read, W: Write> Server<'_, R, W> {
             shield,
             work_dir: self.options.work_dir.clone(),
             gui: false,
-            coupling: Coupling::Traci,
+            coupling: self.options.coupling,
         })
     }
 

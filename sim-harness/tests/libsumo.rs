@@ -9,8 +9,13 @@ use rsu_runtime::graph::N_MAX;
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
 use sim_harness::closed_loop::{Coupling, LoopConfig, RunResult, run};
 use sim_harness::eval::{EvalConfig, EvalScenario, run_eval};
-use sim_harness::libsumo::Libsumo;
+use sim_harness::libsumo::{Libsumo, divert_stdout};
 use sim_harness::scenario::ScenarioSpec;
+use sim_harness::serve::{Request, Response, ScenarioName, VERSION};
+
+#[path = "common/serve_client.rs"]
+mod serve_client;
+use serve_client::Client;
 
 /// libsumo allows one simulation per process: the tests of this file take turns.
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -146,4 +151,79 @@ fn eval_on_libsumo_reports_what_eval_on_traci_does() {
     for dir in [&traci.out_dir, &libsumo.out_dir] {
         let _ = std::fs::remove_dir_all(dir);
     }
+}
+
+/// Every response of one paper-scenario episode served by `serve --sumo <coupling>` to a learner that asks every
+/// vehicle for +1 m/s² (shield on), each as its debug text.
+fn served_episode(coupling: &str) -> Vec<String> {
+    let mut client = Client::spawn(&["--sumo", coupling]);
+    let mut responses = vec![format!("{:?}", client.call(&Request::Hello { version: VERSION }))];
+    let reset = Request::Reset { scenario: ScenarioName::Paper, seed: 3, omega: 0.4, duration_s: 20.0, shield: true };
+    let mut observation = match client.call(&reset) {
+        Response::Observation(o) => o,
+        other => panic!("{coupling}: expected an Observation, got {other:?}"),
+    };
+    responses.push(format!("{observation:?}"));
+    loop {
+        let actions = observation.vehicles.iter().map(|&v| (v, 1.0)).collect();
+        let transition = match client.call(&Request::Step { actions }) {
+            Response::Transition(t) => t,
+            other => panic!("{coupling}: expected a Transition, got {other:?}"),
+        };
+        responses.push(format!("{transition:?}"));
+        if transition.terminated || transition.truncated {
+            break;
+        }
+        observation = transition.observation;
+    }
+    client.send(&Request::Close);
+    assert_eq!(client.wait(), Some(0), "{coupling}: the server's exit code");
+    responses
+}
+
+/// `serve --sumo libsumo` runs SUMO inside the server, its stdout diverted away from the frames, and serves the
+/// very episode the TraCI server does: every response equal, observation for observation.
+#[test]
+fn libsumo_serve_gives_the_traci_servers_episode() {
+    let traci = served_episode("traci");
+    let libsumo = served_episode("libsumo");
+    assert!(traci.len() > 100, "only {} responses", traci.len());
+    assert_eq!(traci.len(), libsumo.len(), "episode lengths");
+    for (i, (t, l)) in traci.iter().zip(&libsumo).enumerate() {
+        assert_eq!(t, l, "response {i}");
+    }
+}
+
+/// The child half of `libsumo_diverted_stdout_keeps_stray_output_out_of_the_protocol`, run by it in a process of
+/// its own (diverting changes the whole process's descriptor 1); without its variable it returns at once.
+#[test]
+fn libsumo_stdout_diversion_child() {
+    if std::env::var_os(DIVERSION_CHILD).is_none() {
+        return;
+    }
+    let mut protocol = divert_stdout().expect("stdout diverted");
+    // What SUMO could print in the serving process: through Rust's stdout and straight to descriptor 1.
+    println!("stray text on stdout");
+    std::io::Write::write_all(&mut std::fs::File::options().write(true).open("/dev/stdout").unwrap(), b"more stray")
+        .unwrap();
+    std::io::Write::write_all(&mut protocol, b"<frame>").unwrap();
+}
+
+const DIVERSION_CHILD: &str = "RSU_TEST_DIVERSION_CHILD";
+
+/// `divert_stdout` (what `serve --sumo libsumo` calls before its first frame): afterwards the frames reach the
+/// original stdout and nothing else does; what the process prints on stdout lands in stderr.
+#[test]
+fn libsumo_diverted_stdout_keeps_stray_output_out_of_the_protocol() {
+    let output = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "libsumo_stdout_diversion_child", "--nocapture", "--test-threads=1"])
+        .env(DIVERSION_CHILD, "1")
+        .output()
+        .expect("the test binary runs");
+    let (stdout, stderr) = (String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+    assert!(output.status.success(), "child failed: {stdout}\n{stderr}");
+    // The test runner's own lines before the test ran are on stdout too; the stray text must not be.
+    assert!(stdout.contains("<frame>"), "stdout: {stdout}");
+    assert!(!stdout.contains("stray"), "stdout: {stdout}");
+    assert!(stderr.contains("stray text on stdout") && stderr.contains("more stray"), "stderr: {stderr}");
 }

@@ -1,78 +1,12 @@
 //! `sim-harness serve --stdio` end to end: the built binary, real SUMO, the protocol of `PROTOCOL.md`.
 
-use std::io::{Read, Write};
-use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use sim_harness::serve::{Request, Response, ScenarioName, VERSION};
 
-struct Client {
-    child: Child,
-    stdin: Option<ChildStdin>,
-    stdout: ChildStdout,
-}
-
-impl Client {
-    fn spawn() -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_sim-harness"))
-            .args(["serve", "--stdio"])
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("sim-harness runs");
-        let stdin = child.stdin.take();
-        let stdout = child.stdout.take().expect("stdout piped");
-        Self { child, stdin, stdout }
-    }
-
-    fn send_raw(&mut self, bytes: &[u8]) {
-        let stdin = self.stdin.as_mut().expect("stdin open");
-        stdin.write_all(bytes).expect("server reads");
-        stdin.flush().unwrap();
-    }
-
-    fn send_frame(&mut self, payload: &[u8]) {
-        let mut bytes = (payload.len() as u32).to_le_bytes().to_vec();
-        bytes.extend_from_slice(payload);
-        self.send_raw(&bytes);
-    }
-
-    fn send(&mut self, request: &Request) {
-        self.send_frame(&postcard::to_stdvec(request).unwrap());
-    }
-
-    fn receive(&mut self) -> Response {
-        let mut len = [0u8; 4];
-        self.stdout.read_exact(&mut len).expect("a response frame");
-        let mut frame = vec![0u8; u32::from_le_bytes(len) as usize];
-        self.stdout.read_exact(&mut frame).expect("the whole frame");
-        let (response, rest) = postcard::take_from_bytes::<Response>(&frame).expect("a valid response");
-        assert!(rest.is_empty(), "trailing bytes in a response");
-        response
-    }
-
-    fn call(&mut self, request: &Request) -> Response {
-        self.send(request);
-        self.receive()
-    }
-
-    /// Waits for the server to exit (at most 20 s) and returns its exit code.
-    fn wait(mut self) -> Option<i32> {
-        drop(self.stdin.take());
-        let deadline = Instant::now() + Duration::from_secs(20);
-        loop {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                return status.code();
-            }
-            if Instant::now() > deadline {
-                let _ = self.child.kill();
-                panic!("the server did not exit");
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-}
+#[path = "common/serve_client.rs"]
+mod serve_client;
+use serve_client::Client;
 
 fn assert_error(response: Response) -> String {
     match response {
@@ -111,7 +45,7 @@ fn check_observation(o: &sim_harness::closed_loop::Observation, omega: f32) {
 
 #[test]
 fn serves_an_episode_and_survives_garbage() {
-    let mut client = Client::spawn();
+    let mut client = Client::spawn(&[]);
     assert_ready(client.call(&Request::Hello { version: VERSION }));
     assert!(assert_error(client.call(&Request::Hello { version: 99 })).contains("version"));
     assert!(assert_error(client.call(&Request::Step { actions: vec![] })).contains("Reset"));
@@ -188,14 +122,14 @@ fn serves_an_episode_and_survives_garbage() {
 
 #[test]
 fn end_of_input_exits_cleanly() {
-    let mut client = Client::spawn();
+    let mut client = Client::spawn(&[]);
     assert_ready(client.call(&Request::Hello { version: VERSION }));
     assert_eq!(client.wait(), Some(0));
 }
 
 #[test]
 fn an_impossible_frame_length_is_answered_then_ends_the_session() {
-    let mut client = Client::spawn();
+    let mut client = Client::spawn(&[]);
     client.send_raw(&[0xde, 0xad, 0xbe, 0xef]);
     assert!(assert_error(client.receive()).contains("exceeds"));
     assert_eq!(client.wait(), Some(1));
