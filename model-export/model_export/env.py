@@ -47,8 +47,18 @@ _EDGE_HIGH = np.array([INV_DISTANCE_MAX, 1.0], np.float32)
 
 def scalarise(reward: np.ndarray, omega: float) -> float:
     """`R_ω = ω·R_eff + (1−ω)·R_env + R_saf` (PROTOCOL.md) of a `[R_eff, R_env, R_saf]` vector."""
-    r_eff, r_env, r_saf = (float(x) for x in np.asarray(reward, np.float64).reshape(3))
-    return omega * r_eff + (1.0 - omega) * r_env + r_saf
+    rows = np.asarray(reward, np.float64).reshape(1, 3)
+    return float(scalarise_rows(rows, np.array([omega], np.float64))[0])
+
+
+def scalarise_rows(rewards: np.ndarray, omegas: np.ndarray) -> np.ndarray:
+    """`scalarise` of every row: rewards [n, 3], omegas [n] -> [n] float64 (the replay buffer's minibatches).
+    One formula for both, so an episode's logged return and the learner's rewards are the same bits."""
+    rewards = np.asarray(rewards, np.float64)
+    omegas = np.asarray(omegas, np.float64)
+    if rewards.ndim != 2 or rewards.shape[1] != 3 or omegas.shape != rewards.shape[:1]:
+        raise ValueError(f"rewards [n, 3] and omegas [n] expected, got {list(rewards.shape)} and {list(omegas.shape)}")
+    return omegas * rewards[:, 0] + (1.0 - omegas) * rewards[:, 1] + rewards[:, 2]
 
 
 def to_graph(obs: dict[str, Any]) -> CompactGraph:

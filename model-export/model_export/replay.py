@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from model_export import contract
+from model_export.env import scalarise_rows
 from model_export.graphs import EDGE_DTYPE, CompactGraph, GraphArrays, PackedBatch, concatenate, pack_arrays
 
 CAPACITY = 1_000_000
@@ -161,8 +162,7 @@ class ReplayBuffer:
         actions = self._actions[indices][np.arange(contract.N_MAX) < states.node_counts[:, None]]
         omegas = self._omegas[indices]
         vectors = self._rewards[indices]
-        # scalarise's formula (env.py), operation for operation in float64, so the result is the same bits.
-        rewards = omegas * vectors[:, 0] + (1.0 - omegas) * vectors[:, 1] + vectors[:, 2]
+        rewards = scalarise_rows(vectors, omegas)
         return Transitions(states=states, actions=np.ascontiguousarray(actions), rewards=rewards.astype(np.float32),
                            next_states=next_states, terminals=self._terminals[indices].astype(np.float32),
                            omegas=omegas.astype(np.float32))

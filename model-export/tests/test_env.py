@@ -19,7 +19,8 @@ from gymnasium.spaces import GraphInstance
 from gymnasium.utils.env_checker import check_env
 
 from model_export import contract
-from model_export.env import HARNESS_ENV_VAR, IntersectionEnv, default_harness, observation_of, scalarise, to_graph
+from model_export.env import (HARNESS_ENV_VAR, IntersectionEnv, default_harness, observation_of, scalarise,
+                               scalarise_rows, to_graph)
 from model_export.graphs import CompactGraph
 from model_export.serve_client import HarnessConnectionError, HarnessError, ServeClient, repo_root
 
@@ -211,6 +212,12 @@ def test_scalarise() -> None:
     assert scalarise(r, 0.0) == pytest.approx(-10.2)
     assert scalarise(r, 1.0) == pytest.approx(-9.5)
     assert scalarise(r, 0.25) == pytest.approx(0.25 * 0.5 + 0.75 * -0.2 - 10.0)
+    # The minibatch form gives each row's scalar, bit for bit.
+    rng = np.random.default_rng(2)
+    rows, omegas = rng.normal(size=(50, 3)), rng.uniform(size=50)
+    assert scalarise_rows(rows, omegas).tolist() == [scalarise(row, w) for row, w in zip(rows, omegas, strict=True)]
+    with pytest.raises(ValueError, match=r"rewards \[n, 3\] and omegas \[n\]"):
+        scalarise_rows(rows, omegas[:-1])
 
 
 @needs_harness
