@@ -169,7 +169,6 @@ enum LoadedPolicy {
     },
 }
 
-/// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name.
 /// The model's path and the start of its SHA-256: a retrained model at the same path is another model, and
 /// `eval` must not reuse the jobs of the old one.
 fn model_label(model: &Path) -> Result<String, String> {
@@ -180,6 +179,7 @@ fn model_label(model: &Path) -> Result<String, String> {
     Ok(format!("{} (sha256 {hex}…)", model.display()))
 }
 
+/// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name.
 fn load_policy(model: &Path, backend: Backend) -> Result<LoadedPolicy, String> {
     let named = |e: OnnxError| format!("{}: {e}", model.display());
     // The contract (parameter and declared input shapes) is checked alike for both backends.
