@@ -74,6 +74,10 @@ pub struct LoopConfig {
     pub coupling: Coupling,
 }
 
+/// Why [`Coupling::Libsumo`] fails in a build without the `libsumo` feature.
+pub const LIBSUMO_NOT_BUILT: &str = "this sim-harness was built without libsumo: rebuild it with \
+                                     `--features libsumo`, or use the TraCI coupling (`--sumo traci`)";
+
 /// How the loop talks to SUMO. Both run the same SUMO on the same files and give the same traffic.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -723,9 +727,7 @@ impl Link {
                 Ok(Link::Libsumo { sumo, failed: None })
             }
             #[cfg(not(feature = "libsumo"))]
-            Coupling::Libsumo => Err("this sim-harness was built without libsumo: rebuild it with \
-                                      `--features libsumo`, or use the TraCI coupling (`--sumo traci`)"
-                .into()),
+            Coupling::Libsumo => Err(LIBSUMO_NOT_BUILT.into()),
         }
     }
 

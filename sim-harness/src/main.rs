@@ -692,7 +692,6 @@ fn run(cli: Cli) -> Result<(), String> {
     Ok(())
 }
 
-/// The `baselines` subcommand.
 /// Where `serve --stdio` writes its frames: stdout itself over TraCI (SUMO is a child with its own output), the
 /// original stdout with descriptor 1 sent to stderr when SUMO runs in this process (`libsumo::divert_stdout`).
 fn serve_output(coupling: Coupling) -> Result<Box<dyn std::io::Write>, String> {
@@ -703,12 +702,11 @@ fn serve_output(coupling: Coupling) -> Result<Box<dyn std::io::Write>, String> {
             .map(|file| Box::new(file) as Box<dyn std::io::Write>)
             .map_err(|e| format!("serve: diverting stdout away from the protocol: {e}")),
         #[cfg(not(feature = "libsumo"))]
-        Coupling::Libsumo => Err("serve: this sim-harness was built without libsumo: rebuild it with \
-                                  `--features libsumo`, or use the TraCI coupling (`--sumo traci`)"
-            .into()),
+        Coupling::Libsumo => Err(format!("serve: {}", closed_loop::LIBSUMO_NOT_BUILT)),
     }
 }
 
+/// The `baselines` subcommand.
 fn run_baselines(
     scenario: ScenarioName,
     duration: f64,
