@@ -152,9 +152,7 @@ class ReplayBuffer:
         arrays by fancy indexing; only the graphs are collected one by one.
         """
         indices = np.asarray(indices, np.int64)
-        if indices.size and (int(indices.min()) < 0 or int(indices.max()) >= self._size):
-            bad = int(indices.min()) if int(indices.min()) < 0 else int(indices.max())
-            raise IndexError(f"slot {bad} holds no transition (size {self._size})")
+        self._check_slots(indices)
         slots = indices.tolist()
         states = concatenate([self._states[i] for i in slots])
         next_states = concatenate([self._next_states[i] for i in slots])
@@ -167,19 +165,19 @@ class ReplayBuffer:
                            next_states=next_states, terminals=self._terminals[indices].astype(np.float32),
                            omegas=omegas.astype(np.float32))
 
-    def _graph(self, store: list[CompactGraph | None], index: int) -> CompactGraph:
-        graph = store[int(index)]
-        if graph is None or index >= self._size:
-            raise IndexError(f"slot {index} holds no transition (size {self._size})")
-        return graph
+    def _check_slots(self, indices: np.ndarray) -> None:
+        """Raise IndexError naming a slot that holds no transition (slots [0, size) are filled, FIFO)."""
+        if indices.size and (int(indices.min()) < 0 or int(indices.max()) >= self._size):
+            bad = int(indices.min()) if int(indices.min()) < 0 else int(indices.max())
+            raise IndexError(f"slot {bad} holds no transition (size {self._size})")
 
     def reward_vector(self, index: int) -> np.ndarray:
         """The stored (R_eff, R_env, R_saf) of a slot (for inspection and tests)."""
-        self._graph(self._states, index)
+        self._check_slots(np.array([index]))
         return self._rewards[index].copy()
 
     def omega(self, index: int) -> float:
-        self._graph(self._states, index)
+        self._check_slots(np.array([index]))
         return float(self._omegas[index])
 
     def nbytes(self) -> int:

@@ -57,9 +57,9 @@ MAX_FRAME_LEN: Final[int] = 1 << 20
 DEFAULT_TIMEOUT_S: Final[float] = 120.0
 """Longest wait for one response; a `Reset` of the paper scenario (netconvert, SUMO start) takes seconds."""
 SCENARIOS: Final[dict[str, int]] = {"paper": 0, "reference": 1}
+"""Scenario name → `Reset.scenario` variant index."""
 SUMO_COUPLINGS: Final[tuple[str, ...]] = ("traci", "libsumo")
 """The server's `--sumo` values: SUMO as its child over TraCI, or inside it through libsumo."""
-"""Scenario name → `Reset.scenario` variant index."""
 CLOSE_TIMEOUT_S: Final[float] = 10.0
 """Longest wait for the server to exit after `Close` (it only closes SUMO) before it is killed."""
 STDERR_TAIL_BYTES: Final[int] = 4000

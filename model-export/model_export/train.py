@@ -64,6 +64,7 @@ from model_export.learners import ParallelLearners
 from model_export.networks import Actor
 from model_export.replay import ReplayBuffer
 from model_export.scenes import random_scene
+from model_export.serve_client import SUMO_COUPLINGS
 from model_export.td3 import TD3, TD3Config
 
 EVAL_SEED = 7919
@@ -106,11 +107,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per ω (reference scenario)")
     parser.add_argument("--eval-duration", type=float, default=120.0, help="simulated s per ω (paper scenario)")
     parser.add_argument("--eval-jobs", type=int, default=2)
-    parser.add_argument("--eval-sumo", choices=("traci", "libsumo"), default="traci",
+    parser.add_argument("--eval-sumo", choices=SUMO_COUPLINGS, default="traci",
                         help="how the evaluation's harness runs SUMO (libsumo: in-process, one job at a time, "
                              "~10 ms instead of ~200 ms per episode start; needs a harness built with "
                              "--features libsumo; same results)")
-    parser.add_argument("--env-sumo", choices=("traci", "libsumo"), default="traci",
+    parser.add_argument("--env-sumo", choices=SUMO_COUPLINGS, default="traci",
                         help="how the training environment's harness (`sim-harness serve`) runs SUMO (libsumo: "
                              "in-process, a faster step and episode start; needs a harness built with "
                              "--features libsumo; same traffic)")
