@@ -9,8 +9,10 @@ each do run in parallel.
 How, for `learners` processes (this one is learner 0 and owns the agent the trainer uses):
 
 - learner 0 draws the minibatch's slots and the target-policy smoothing noise exactly as a lone learner does
-  (same generators, same order), keeps the first share and sends each other learner its share as numpy arrays
-  (`replay.Transitions`) with its slice of the noise;
+  (same generators, same order), sends each other learner its share as numpy arrays (`replay.Transitions`)
+  with its slice of the noise, and only then gathers its own (the first) share, while the others unpack theirs;
+  in a training run learner 0 also acts and steps the environment while the others wait, so it may take a
+  smaller share (`lead_share`);
 - every learner runs `TD3.update` on its share with the whole minibatch's size and a `reduce` that sums the flat
   gradient buffer (`td3.FlatGradients`) over the learners through shared memory: each writes its row, all meet
   at a barrier (pipes), each sums the rows with the same operation, so every learner gets the same bits, takes
@@ -27,7 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import traceback
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -127,17 +129,45 @@ def _learner_main(rank: int, control: Connection, sync: Connection, rows: torch.
             pass
 
 
+@dataclass(frozen=True)
+class Prefetched:
+    """A minibatch handed out by `ParallelLearners.prefetch`: learner 0's share, its slice of the smoothing
+    noise and the whole minibatch's size."""
+
+    own: Transitions
+    noise: torch.Tensor
+    batch_size: int
+
+
+def split_minibatch(indices: np.ndarray, learners: int, lead_share: float | None = None) -> list[np.ndarray]:
+    """A minibatch's slots per learner: contiguous, learner 0 first. Learner 0 takes `lead_share` of them (at
+    least one, leaving at least one per other learner) and the others split the rest as equally as possible;
+    without a `lead_share` all split equally."""
+    if lead_share is None:
+        return np.array_split(indices, learners)
+    others = learners - 1
+    lead = min(max(round(len(indices) * lead_share), 1), len(indices) - others)
+    return [indices[:lead], *np.array_split(indices[lead:], others)]
+
+
 class ParallelLearners:
     """`learners` processes sharing every TD3 update of `agent` (this process is learner 0; see module docs).
 
-    Use as a context manager, or call `close`; `update` replaces `agent.update(buffer.sample(...))`.
+    Use as a context manager, or call `close`; `update` replaces `agent.update(buffer.sample(...))`, and a
+    training loop splits it into `prefetch` (before it acts) and `complete` (after it has stored the step).
+    `lead_share` is learner 0's fraction of each minibatch (`split_minibatch`; default an equal split): learner 0
+    also acts, steps the environment and gathers every share, so with 2 learners a share of 0.4 kept both cores
+    busier (busy 95 % / 90 % against 98 % / 82 % with equal shares, reference scenario, 2-core VM).
     """
 
-    def __init__(self, agent: TD3, learners: int, threads: int = 1) -> None:
+    def __init__(self, agent: TD3, learners: int, threads: int = 1, lead_share: float | None = None) -> None:
         if learners < 2:
             raise ValueError(f"ParallelLearners needs at least 2 learners, got {learners}")
+        if lead_share is not None and not 0.0 < lead_share < 1.0:
+            raise ValueError(f"lead_share must be a fraction strictly between 0 and 1, got {lead_share}")
         self.agent = agent
         self.learners = learners
+        self.lead_share = lead_share
         capacity = max(agent.critic_gradients.buffer.numel(), agent.actor_gradients.buffer.numel())
         self._rows = torch.zeros(2, learners, capacity).share_memory_()
         context = torch.multiprocessing.get_context("spawn")
@@ -168,6 +198,7 @@ class ParallelLearners:
             self.close()
             raise
         self._reduce = _SharedSum(0, self._rows, self._syncs, self._describe)
+        self._pending: Prefetched | None = None
 
     def _describe(self) -> str:
         """What the other learners report or their exit codes (for error messages)."""
@@ -198,27 +229,48 @@ class ParallelLearners:
         return tuple(message)
 
     def shares(self, indices: np.ndarray) -> list[np.ndarray]:
-        """The minibatch's slots per learner: contiguous, as equal as possible, learner 0 first."""
-        return np.array_split(indices, self.learners)
+        """The minibatch's slots per learner (`split_minibatch` with this setup's learners and lead share)."""
+        return split_minibatch(indices, self.learners, self.lead_share)
+
+    def prefetch(self, buffer: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> Prefetched:
+        """Draw the next update's minibatch as `buffer.sample(batch_size, rng)` would, and hand the other
+        learners their shares: they start on them at once, while this process acts and steps the environment
+        before it `complete`s the update with its own share (gathered here, so the minibatch is the buffer's
+        state now, whatever is stored in between)."""
+        if batch_size < self.learners:
+            raise ValueError(f"batch size {batch_size} is smaller than the number of learners ({self.learners})")
+        if self._pending is not None:
+            raise RuntimeError("prefetch called again before the previous minibatch's update was completed")
+        shares = self.shares(buffer.draw(batch_size, rng))
+        # The other learners' shares first, so that they start while this one gathers its own share.
+        others: list[Transitions] = [buffer.gather(share) for share in shares[1:]]
+        node_counts = [buffer.next_state_vehicles(shares[0]), *(part.next_states.nodes.shape[0] for part in others)]
+        noise = self.agent.target_noise(sum(node_counts))  # one draw for the minibatch, as a lone learner's
+        noise_parts = noise.split(node_counts)
+        for rank, (control, part) in enumerate(zip(self._controls, others, strict=True), start=1):
+            try:
+                control.send(("update", part, noise_parts[rank].numpy(), batch_size))
+            except (BrokenPipeError, OSError):
+                raise LearnerError(f"learner {rank} has gone; {self._describe()}") from None
+        self._pending = Prefetched(buffer.gather(shares[0]), noise_parts[0], batch_size)
+        return self._pending
+
+    def complete(self, prefetched: Prefetched) -> UpdateInfo:
+        """The TD3 update on the minibatch of the last `prefetch`, shared with the other learners."""
+        if prefetched is not self._pending:
+            raise RuntimeError("complete needs the minibatch of the last prefetch, once")
+        self._pending = None
+        return self.agent.update(prefetched.own.to_batch(), minibatch_size=prefetched.batch_size,
+                                 noise=prefetched.noise, reduce=self._reduce)
 
     def update(self, buffer: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> UpdateInfo:
         """One TD3 update on a minibatch drawn as `buffer.sample(batch_size, rng)` would draw it."""
-        if batch_size < self.learners:
-            raise ValueError(f"batch size {batch_size} is smaller than the number of learners ({self.learners})")
-        parts: list[Transitions] = [buffer.gather(share) for share in self.shares(buffer.draw(batch_size, rng))]
-        node_counts = [part.next_states.nodes.shape[0] for part in parts]
-        noise = self.agent.target_noise(sum(node_counts))  # one draw for the minibatch, as a lone learner's
-        noise_parts = noise.split(node_counts)
-        for rank, control in enumerate(self._controls, start=1):
-            try:
-                control.send(("update", parts[rank], noise_parts[rank].numpy(), batch_size))
-            except (BrokenPipeError, OSError):
-                raise LearnerError(f"learner {rank} has gone; {self._describe()}") from None
-        return self.agent.update(parts[0].to_batch(), minibatch_size=batch_size, noise=noise_parts[0],
-                                 reduce=self._reduce)
+        return self.complete(self.prefetch(buffer, batch_size, rng))
 
     def check_in_step(self) -> None:
         """Raise LearnerError unless every learner holds exactly learner 0's parameters."""
+        if self._pending is not None:  # the others are inside that update, waiting for this process
+            raise RuntimeError("check_in_step between prefetch and complete")
         own = parameter_digest(self.agent)
         for rank, control in enumerate(self._controls, start=1):
             control.send(("digest",))

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -168,6 +169,48 @@ def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = N
     return torch.baddbmm(bias.unsqueeze(-2), x.expand(weight.shape[0], *x.shape[-2:]), weight_t)
 
 
+class _RelationProduct(torch.autograd.Function):
+    """Σ_r-ready per-pair products: row p of relation r's block times W_r, for pairs grouped by relation.
+
+    pair_means [H, P, in], relation_weight [H, R, out, in], blocks ((r, start, end), …) -> [H, P, out].
+    One batched product per non-empty relation, each written straight into its rows of one output (and, in the
+    backward, into its rows of the input gradient and its slice of the weight gradient): a split + cat
+    formulation copies every [H, P, ·] tensor once more per pass and per backward, which the profile of an
+    update showed as 13 % of its time (cat alone).
+    """
+
+    @staticmethod
+    def forward(ctx: Any, pair_means: torch.Tensor, relation_weight: torch.Tensor,
+                blocks: tuple[tuple[int, int, int], ...]) -> torch.Tensor:
+        ctx.save_for_backward(pair_means, relation_weight)
+        ctx.blocks = blocks
+        out = pair_means.new_empty(pair_means.shape[0], pair_means.shape[1], relation_weight.shape[-2])
+        for relation, start, end in blocks:
+            torch.bmm(pair_means[:, start:end], relation_weight[:, relation].transpose(1, 2), out=out[:, start:end])
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
+        pair_means, relation_weight = ctx.saved_tensors
+        grad = grad.contiguous()
+        grad_means = grad_weight = None
+        if ctx.needs_input_grad[0]:
+            grad_means = torch.empty_like(pair_means)
+            for relation, start, end in ctx.blocks:
+                torch.bmm(grad[:, start:end], relation_weight[:, relation], out=grad_means[:, start:end])
+        if ctx.needs_input_grad[1]:
+            grad_weight = torch.zeros_like(relation_weight)  # relations without pairs get no gradient
+            for relation, start, end in ctx.blocks:
+                torch.bmm(grad[:, start:end].transpose(1, 2), pair_means[:, start:end], out=grad_weight[:, relation])
+        return grad_means, grad_weight, None
+
+
+def _relation_blocks(batch: PackedBatch) -> tuple[tuple[int, int, int], ...]:
+    """(relation, first pair, end) of every relation with pairs in the batch."""
+    offsets = batch.relation_offsets
+    return tuple((r, offsets[r], offsets[r + 1]) for r in range(len(offsets) - 1) if offsets[r + 1] > offsets[r])
+
+
 def _combine_packed(x: torch.Tensor, pair_means: torch.Tensor, batch: PackedBatch, self_weight: torch.Tensor,
                     relation_weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """`RelationalConv.combine` on a packed batch: x [..., V, in], pair_means [..., P, message] (the non-empty
@@ -177,17 +220,12 @@ def _combine_packed(x: torch.Tensor, pair_means: torch.Tensor, batch: PackedBatc
     product for all heads); summing the products onto their targets gives Σ_r W_r mean_r, where an absent pair
     is the dense pass's zero mean.
     """
-    offsets = batch.relation_offsets
-    sizes = [offsets[r + 1] - offsets[r] for r in range(len(offsets) - 1)]
-    # split/unbind rather than slicing/indexing: their backward is one cat/stack, where each slice's or
-    # index's backward would allocate and fill a zero tensor of the full size (R of them per layer).
-    blocks = [torch.matmul(block, weight.transpose(-1, -2))
-              for block, weight, size in zip(pair_means.split(sizes, dim=-2), relation_weight.unbind(-3), sizes)
-              if size > 0]
-    if blocks:
-        per_pair = torch.cat(blocks, dim=-2)  # [..., P, out]
-    else:
-        per_pair = pair_means.new_zeros(*pair_means.shape[:-1], relation_weight.shape[-2])
+    headless = pair_means.dim() == 2
+    if headless:  # the actor: a head axis of 1, so that one product serves both
+        pair_means, relation_weight = pair_means.unsqueeze(0), relation_weight.unsqueeze(0)
+    per_pair = _RelationProduct.apply(pair_means, relation_weight, _relation_blocks(batch))  # [H, P, out]
+    if headless:
+        per_pair = per_pair.squeeze(0)
     return F.relu(_linear(x, self_weight, bias) + batch.pair_to_target.apply(per_pair))
 
 

@@ -23,6 +23,7 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -164,6 +165,13 @@ class ReplayBuffer:
         return Transitions(states=states, actions=np.ascontiguousarray(actions), rewards=rewards.astype(np.float32),
                            next_states=next_states, terminals=self._terminals[indices].astype(np.float32),
                            omegas=omegas.astype(np.float32))
+
+    def next_state_vehicles(self, indices: Sequence[int] | np.ndarray) -> int:
+        """Vehicles in the next states of the given slots, all together (the node rows `gather` would give s')."""
+        indices = np.asarray(indices, np.int64)
+        self._check_slots(indices)
+        # Slots below the size are filled (`_check_slots`), so none of these is None.
+        return sum(cast(CompactGraph, self._next_states[i]).num_nodes for i in indices.tolist())
 
     def _check_slots(self, indices: np.ndarray) -> None:
         """Raise IndexError naming a slot that holds no transition (slots [0, size) are filled, FIFO)."""

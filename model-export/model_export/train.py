@@ -12,7 +12,9 @@ The loop, top to bottom:
   (seed, episode index) and is logged (`episodes.csv`), so every SUMO run can be repeated;
 - the first `--start-steps` steps act uniformly at random, later ones with π(s) + N(0, 0.5²), clipped;
 - every transition with at least one vehicle goes to the replay buffer with its ω; after the start steps, one
-  TD3 update per environment step (with `--learners 2` shared by two processes, `learners.py`);
+  TD3 update per environment step (with `--learners 2` shared by two processes, `learners.py`), on a minibatch
+  drawn from the buffer as it stood when the step began: the step's own transition can be drawn from the next
+  update on, and the other learners work on their shares while this process acts and steps the environment;
 - evaluation at step 0 and at the end of the first episode after each multiple of `--eval-every`: the actor is
   exported to ONNX (the export's own trace and checks) and evaluated by `sim-harness eval` over an ω sweep with
   the shield off, i.e. by the RSU's own runtime, exactly as a shipped model would be;
@@ -60,9 +62,9 @@ import torch
 
 from model_export import contract, export
 from model_export.env import IntersectionEnv, scalarise, to_graph
-from model_export.learners import ParallelLearners
+from model_export.learners import ParallelLearners, Prefetched
 from model_export.networks import Actor
-from model_export.replay import ReplayBuffer
+from model_export.replay import ReplayBuffer, Transitions
 from model_export.scenes import random_scene
 from model_export.serve_client import SUMO_COUPLINGS
 from model_export.td3 import TD3, TD3Config
@@ -123,6 +125,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--learners", type=int, default=1,
                         help="processes sharing each TD3 update (data-parallel, model_export.learners): 2 for a "
                              "lone run on 2 cores; the same minibatches and noise, equal up to float rounding")
+    parser.add_argument("--lead-share", type=float, default=None,
+                        help="with --learners: the fraction of each minibatch the first learner (this process, "
+                             "which also acts, steps the environment and hands out the shares) takes; default "
+                             "an equal split")
     parser.add_argument("--shield", choices=("on", "off"), default="off",
                         help="safety shield while training (off: the policy learns from its own collisions)")
     args = parser.parse_args(argv)
@@ -134,6 +140,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
             parser.error(f"--{name.replace('_', '-')} must be positive")
     if args.start_steps < 0:
         parser.error("--start-steps must not be negative")
+    if args.lead_share is not None and not (args.learners > 1 and 0.0 < args.lead_share < 1.0):
+        parser.error(f"--lead-share needs --learners 2 or more and a fraction strictly between 0 and 1, got "
+                     f"{args.lead_share} with --learners {args.learners}")
     if args.batch_size < args.learners:
         parser.error(f"--batch-size {args.batch_size} is smaller than --learners {args.learners}")
     return args
@@ -355,7 +364,8 @@ def train(args: argparse.Namespace) -> RunState:
         return wall_before + time.perf_counter() - process_start
 
     # Started after a resume has loaded the agent: the other learners begin as copies of it.
-    learners = ParallelLearners(agent, args.learners, args.threads) if args.learners > 1 else None
+    learners = (ParallelLearners(agent, args.learners, args.threads, args.lead_share) if args.learners > 1
+                else None)
 
     def evaluate_and_checkpoint() -> None:
         if learners is not None:
@@ -423,6 +433,13 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
         done = False
         while not done:
             n = state.num_nodes
+            fetch_started = time.perf_counter()
+            # This step's update samples the buffer as it stands before the step: drawn (and, with several
+            # learners, handed out) now, the other learners work on their shares while this one acts.
+            prefetched: Prefetched | Transitions | None = None
+            if run.step >= args.start_steps and len(buffer) > 0:
+                prefetched = (learners.prefetch(buffer, args.batch_size, rng) if learners is not None
+                              else buffer.gather(buffer.draw(args.batch_size, rng)))
             started = time.perf_counter()
             if run.step < args.start_steps:
                 actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
@@ -437,19 +454,20 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             if n > 0:  # with no vehicle there was no decision to learn from
                 buffer.add(state, actions, reward, omega, next_state, terminated)
             run.step += 1
-            if run.step > args.start_steps and len(buffer) > 0:
-                update = (learners.update(buffer, args.batch_size, rng) if learners is not None
-                          else agent.update(buffer.sample(args.batch_size, rng)))
+            if prefetched is not None:
+                update = (learners.complete(prefetched) if isinstance(prefetched, Prefetched)
+                          else agent.update(prefetched.to_batch()))
                 run.critic_loss_sum += update.critic_loss
                 run.critic_loss_count += 1
                 if update.actor_loss is not None:
                     run.actor_loss_sum += update.actor_loss
                     run.actor_loss_count += 1
             learned = time.perf_counter()
+            learning = (started - fetch_started) + (learned - stepped)
             run.act_s += acted - started
             run.env_s += stepped - acted
-            run.learn_s += learned - stepped
-            phases += (acted - started, stepped - acted, learned - stepped)
+            run.learn_s += learning
+            phases += (acted - started, stepped - acted, learning)
             totals += reward
             episode_return += float(scalarise(reward, omega))
             collisions += int(info["collisions"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_export.learners import LearnerError, ParallelLearners
+from model_export.learners import LearnerError, ParallelLearners, split_minibatch
 from model_export.replay import ReplayBuffer
 from model_export.td3 import TD3
 from tests.transitions import fill, small_config
@@ -21,13 +21,15 @@ def buffer() -> ReplayBuffer:
     return buffer
 
 
-def test_two_learners_give_one_learners_update(buffer: ReplayBuffer) -> None:
+@pytest.mark.parametrize("lead_share", [None, 0.3])
+def test_two_learners_give_one_learners_update(buffer: ReplayBuffer, lead_share: float | None) -> None:
     """Same minibatches, same noise, gradients summed across processes: equal up to float rounding, for the
-    critic-only and the delayed actor updates alike, and the learners stay bit-identical to each other."""
+    critic-only and the delayed actor updates alike, for equal and unequal shares, and the learners stay
+    bit-identical to each other."""
     config = small_config()
     lone, shared = TD3(config, seed=11), TD3(config, seed=11)
     lone_rng, shared_rng = np.random.default_rng(3), np.random.default_rng(3)
-    with ParallelLearners(shared, learners=2) as learners:
+    with ParallelLearners(shared, learners=2, lead_share=lead_share) as learners:
         for _ in range(4):
             expected = lone.update(buffer.sample(config.batch_size, lone_rng))
             got = learners.update(buffer, config.batch_size, shared_rng)
@@ -60,6 +62,47 @@ def test_an_odd_minibatch_splits_and_a_too_small_one_is_refused(buffer: ReplayBu
         assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
         with pytest.raises(ValueError, match="smaller than the number of learners"):
             learners.update(buffer, 1, np.random.default_rng(0))
+
+
+def test_minibatch_shares() -> None:
+    slots = np.arange(10)
+    assert [s.tolist() for s in split_minibatch(slots, 2)] == [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]]
+    assert [len(s) for s in split_minibatch(slots, 2, 0.3)] == [3, 7]
+    assert [len(s) for s in split_minibatch(slots, 3, 0.4)] == [4, 3, 3]
+    # Every learner keeps at least one graph, whatever the share.
+    assert [len(s) for s in split_minibatch(slots, 3, 0.01)] == [1, 5, 4]
+    assert [len(s) for s in split_minibatch(slots, 3, 0.99)] == [8, 1, 1]
+    assert np.array_equal(np.concatenate(split_minibatch(slots, 3, 0.4)), slots)
+    with pytest.raises(ValueError, match="lead_share must be a fraction strictly between 0 and 1"):
+        ParallelLearners(TD3(small_config()), learners=2, lead_share=1.0)
+
+
+def test_a_prefetched_minibatch_is_the_buffer_as_it_was(buffer: ReplayBuffer) -> None:
+    """prefetch hands out the minibatch before the step's transition is stored: the update is the lone learner's
+    on the buffer as it was, even where the new transition overwrites a drawn slot; misuse is refused."""
+    small = ReplayBuffer(40)
+    fill(small, np.random.default_rng(6), 40)  # full: the next add overwrites slot 0
+    config = small_config()
+    lone, shared = TD3(config, seed=12), TD3(config, seed=12)
+    lone_rng, shared_rng = np.random.default_rng(9), np.random.default_rng(9)
+    slots = small.draw(config.batch_size, np.random.default_rng(9))
+    assert 0 in split_minibatch(slots, 2, 0.6)[0]  # the overwritten slot is in this process's own share
+    expected = lone.update(small.gather(slots).to_batch())
+    lone_rng.integers(0, len(small), size=config.batch_size)
+    with ParallelLearners(shared, learners=2, lead_share=0.6) as learners:
+        prefetched = learners.prefetch(small, config.batch_size, shared_rng)
+        with pytest.raises(RuntimeError, match="before the previous minibatch's update was completed"):
+            learners.prefetch(small, config.batch_size, shared_rng)
+        with pytest.raises(RuntimeError, match="between prefetch and complete"):
+            learners.check_in_step()
+        fill(small, np.random.default_rng(7), 1)
+        got = learners.complete(prefetched)
+        assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
+        torch.testing.assert_close(shared.critic_gradients.buffer, lone.critic_gradients.buffer, rtol=1e-4, atol=1e-7)
+        with pytest.raises(RuntimeError, match="the minibatch of the last prefetch, once"):
+            learners.complete(prefetched)
+        learners.check_in_step()
+    assert shared_rng.integers(1 << 30) == lone_rng.integers(1 << 30)
 
 
 def test_a_learner_out_of_step_is_detected(buffer: ReplayBuffer) -> None:

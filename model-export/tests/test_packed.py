@@ -11,7 +11,7 @@ import torch
 from conftest import run_actor
 from model_export import contract
 from model_export.graphs import EDGE_DTYPE, CompactGraph, PackedBatch, pack
-from model_export.networks import Actor, GraphTrunk, TwinCritic, trunk_packed
+from model_export.networks import Actor, GraphTrunk, TwinCritic, _RelationProduct, trunk_packed
 from model_export.scenes import Scene, load_scenes, random_scene
 
 GOLDEN_SCENES = Path(__file__).resolve().parents[2] / "onnx" / "golden" / "scenes.json"
@@ -185,6 +185,24 @@ def test_packed_gradients_equal_dense_gradients(rng: np.random.Generator) -> Non
         (out * w).sum().backward()
     for name, p in actor.named_parameters():
         torch.testing.assert_close(packed[name], p.grad, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_relation_product_gradients() -> None:
+    """The per-relation product's hand-written backward (rows written in place, no split/cat) is the true
+    gradient, for every input, with a relation that has no pairs, and when only one input needs it."""
+    torch.manual_seed(3)
+    blocks = ((0, 0, 3), (2, 3, 4), (3, 4, 9))  # relation 1 has no pairs
+    means = torch.randn(2, 9, 5, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 4, 3, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda m, w: _RelationProduct.apply(m, w, blocks), (means, weight))
+    expected = torch.cat([means[:, a:b] @ weight[:, r].transpose(1, 2) for r, a, b in blocks], dim=1)
+    torch.testing.assert_close(_RelationProduct.apply(means, weight, blocks), expected)
+    _RelationProduct.apply(means, weight, blocks).sum().backward()
+    assert weight.grad is not None and torch.all(weight.grad[:, 1] == 0)
+    frozen = weight.detach()
+    means.grad = None
+    _RelationProduct.apply(means, frozen, blocks).sum().backward()  # the actor step through a frozen critic
+    assert means.grad is not None and frozen.grad is None
 
 
 # --- twin critic ---------------------------------------------------------------------------------------------

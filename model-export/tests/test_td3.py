@@ -144,6 +144,14 @@ def test_replay_is_fifo() -> None:
     assert buffer._states[1] is buffer._next_states[0]
 
 
+def test_next_state_vehicles_counts_what_gather_gives(buffer: ReplayBuffer) -> None:
+    slots = np.array([3, 3, 0, 63, 17])
+    assert buffer.next_state_vehicles(slots) == buffer.gather(slots).next_states.nodes.shape[0]
+    assert buffer.next_state_vehicles(np.array([], np.int64)) == 0
+    with pytest.raises(IndexError, match="slot 64 holds no transition"):
+        buffer.next_state_vehicles(np.array([1, 64]))
+
+
 def test_replay_save_load_round_trip(tmp_path: Path) -> None:
     rng = np.random.default_rng(9)
     buffer = ReplayBuffer(capacity=50)

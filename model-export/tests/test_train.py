@@ -127,15 +127,23 @@ def test_resumed_run_equals_an_uninterrupted_one(straight: Path, tmp_path: Path)
 def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> None:
     """With --learners 2 every update is shared by a second process; the run stays reproducible and resumable
     (the learners restart as copies of the checkpoint's agent)."""
-    uninterrupted = run(tmp_path / "straight", 300, "--learners", "2")
-    run(tmp_path / "resumed", 150, "--learners", "2")
-    resumed = run(tmp_path / "resumed", 300, "--learners", "2", "--resume")
+    two = ("--learners", "2", "--lead-share", "0.4")  # unequal shares, as a lone run on 2 cores uses
+    uninterrupted = run(tmp_path / "straight", 300, *two)
+    run(tmp_path / "resumed", 150, *two)
+    resumed = run(tmp_path / "resumed", 300, *two, "--resume")
     assert resumed.step == uninterrupted.step and resumed.episodes == uninterrupted.episodes
     straight_actor = torch.load(tmp_path / "straight" / "actor.pt", weights_only=True)
     resumed_actor = torch.load(tmp_path / "resumed" / "actor.pt", weights_only=True)
     for name, tensor in straight_actor.items():
         assert torch.equal(tensor, resumed_actor[name]), name
     assert read_csv(tmp_path / "resumed" / "episodes.csv") == read_csv(tmp_path / "straight" / "episodes.csv")
+
+
+@pytest.mark.parametrize("extra", [["--lead-share", "0.4"], ["--learners", "2", "--lead-share", "1"]])
+def test_a_lead_share_needs_learners_and_a_fraction(extra: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        train.parse_args([*COMMON, "--steps", "10", *extra])
+    assert "--lead-share needs --learners 2 or more and a fraction strictly between 0 and 1" in capsys.readouterr().err
 
 
 def test_resume_refuses_other_settings(straight: Path) -> None:
