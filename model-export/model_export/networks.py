@@ -175,8 +175,8 @@ class _RelationProduct(torch.autograd.Function):
     pair_means [H, P, in], relation_weight [H, R, out, in], blocks ((r, start, end), …) -> [H, P, out].
     One batched product per non-empty relation, each written straight into its rows of one output (and, in the
     backward, into its rows of the input gradient and its slice of the weight gradient): a split + cat
-    formulation copies every [H, P, ·] tensor once more per pass and per backward, which the profile of an
-    update showed as 13 % of its time (cat alone).
+    formulation copies every [H, P, ·] tensor once more per pass and per backward (in the profile of an update,
+    `cat` took 13 % of its time, mostly here; 470 calls per 20 updates before, 170 after).
     """
 
     @staticmethod
