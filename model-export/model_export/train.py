@@ -32,11 +32,12 @@ atomically.
 
 Cost (reference scenario, release harness, 2-core AVX2 VM of 2026-12-18, `--learners 2 --lead-share 0.4
 --eval-sumo libsumo --env-sumo libsumo`): a whole 300 000-step run took 1.47 h, 52 steps/s once updates start
-(evaluations of ~2 s included; the VM's speed drifts, on 2026-12-17 it gave ~25 steps/s). The update is bound
-by eager torch's per-op cost (~6–8 ms fixed per update) and 0.76 GFLOP of matrix products per update (paper scenario: 4.9 GFLOP, where two learners gain 1.9×);
-details and the benchmark in model-export/README.md (`python -m model_export.bench_networks`). `training.csv`
-splits each interval's wall time into acting, `env.step` and learning (`act_s`, `env_s`, `learn_s`): learning
-is ~88 % of a step. `--env-sumo libsumo` trains the same run bit-identically, ~3 % faster.
+(evaluations of ~2 s included; the VM's speed drifts, on 2026-12-17 it gave ~25 steps/s). The update is bound by
+eager torch's per-op cost (~6–8 ms fixed per update) and 0.76 GFLOP of matrix products per update (paper
+scenario: 4.9 GFLOP, where two learners gain 1.9×); details and the benchmark in model-export/README.md (`python
+-m model_export.bench_networks`). `training.csv` splits each interval's wall time into acting, `env.step` and
+learning (`act_s`, `env_s`, `learn_s`): learning is ~88 % of a step. `--env-sumo libsumo` trains the same run
+bit-identically, ~3 % faster.
 """
 
 from __future__ import annotations
