@@ -114,8 +114,8 @@ def sampled_updates(graphs: Sequence[CompactGraph], next_graphs: Sequence[Compac
 
     rows = {"sample + update, 1 learner": per_update(lambda: lone.update(buffer.sample(size, rng)))}
     if learners > 1:
-        with ParallelLearners(TD3(config, seed=0), learners, torch.get_num_threads()) as parallel:
-            rows[f"sample + update, {learners} learners"] = per_update(lambda: parallel.update(buffer, size, rng))
+        with ParallelLearners(TD3(config, seed=0), buffer, learners, torch.get_num_threads()) as parallel:
+            rows[f"sample + update, {learners} learners"] = per_update(lambda: parallel.update(size, rng))
     return rows
 
 

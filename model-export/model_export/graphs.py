@@ -166,12 +166,26 @@ class SparseMap:
             raise ValueError(f"SparseMap {list(self.shape)} applied to {list(x.shape)}")
         if x.dim() == 2:
             return _SparseProduct.apply(self.matrix, self.transpose, x.contiguous())
-        heads = x.shape[0]
+        matrix, transpose = self._heads(x.shape[0])
+        flat = _SparseProduct.apply(matrix, transpose, x.contiguous().view(-1, x.shape[-1]))
+        return flat.view(x.shape[0], rows, x.shape[-1])
+
+    def product(self, x: torch.Tensor, transpose: bool = False) -> torch.Tensor:
+        """A x (or Aᵀ x) on every head, outside autograd (the packed trunk's own backward uses it):
+        x [H, cols, K] -> [H, rows, K] (rows and cols swapped for Aᵀ)."""
+        rows, cols = self.shape[::-1] if transpose else self.shape
+        if x.dim() != 3 or x.shape[1] != cols:
+            raise ValueError(f"SparseMap {list(self.shape)}{'ᵀ' if transpose else ''} applied to {list(x.shape)}")
+        matrix = self._heads(x.shape[0])[1 if transpose else 0]
+        return matrix.apply(x.contiguous().view(-1, x.shape[-1])).view(x.shape[0], rows, x.shape[-1])
+
+    def _heads(self, heads: int) -> tuple[CsrIndex, CsrIndex]:
+        """The map and its transpose as block-diagonal copies for `heads` heads (built once per head count)."""
+        if heads == 1:
+            return self.matrix, self.transpose
         if heads not in self._stacked:
             self._stacked[heads] = (self.matrix.stacked(heads), self.transpose.stacked(heads))
-        matrix, transpose = self._stacked[heads]
-        flat = _SparseProduct.apply(matrix, transpose, x.contiguous().view(heads * cols, x.shape[-1]))
-        return flat.view(heads, rows, x.shape[-1])
+        return self._stacked[heads]
 
 
 def _csr(rows: np.ndarray, cols: np.ndarray, values: np.ndarray | None, shape: tuple[int, int]) -> CsrIndex:

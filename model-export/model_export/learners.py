@@ -6,17 +6,21 @@ with 2 threads than with 1, its small element-wise ops slower), and Python threa
 half-batch backward passes in two threads: no gain). Two processes with one thread each and half the minibatch
 each do run in parallel.
 
-How, for `learners` processes (this one is learner 0 and owns the agent the trainer uses):
+How, for `learners` processes (this one is learner 0 and owns the agent and the replay buffer the trainer uses):
 
+- every other learner keeps a mirror of the replay buffer: each stored transition goes to it as it is stored
+  (`add`; a state that is the previous next state is not sent again, so the mirror shares graphs as the buffer
+  does), so that a minibatch is handed out as slots, and each learner gathers and packs its own share in
+  parallel (gathering both shares on learner 0 cost ~3 ms of its ~20 ms per update, with the other learner
+  idle meanwhile);
 - learner 0 draws the minibatch's slots and the target-policy smoothing noise exactly as a lone learner does
-  (same generators, same order), sends each other learner its share as numpy arrays (`replay.Transitions`)
-  with its slice of the noise, and only then gathers its own (the first) share, while the others unpack theirs;
-  in a training run learner 0 also acts and steps the environment while the others wait, so it may take a
-  smaller share (`lead_share`);
+  (same generators, same order), sends each other learner its slots with its slice of the noise, and then
+  gathers its own (the first) share; in a training run learner 0 also acts and steps the environment while the
+  others work, so it may take a smaller share (`lead_share`);
 - every learner runs `TD3.update` on its share with the whole minibatch's size and a `reduce` that sums the flat
   gradient buffer (`td3.FlatGradients`) over the learners through shared memory: each writes its row, all meet
   at a barrier (pipes), each sums the rows with the same operation, so every learner gets the same bits, takes
-  the same optimizer step and keeps the same parameters (checked: `check_in_step`);
+  the same optimizer step and keeps the same parameters (checked with the mirrors' sizes: `check_in_step`);
 - the shared rows alternate between two sets (reduction k uses set k mod 2): a learner writes set k mod 2 only
   after barrier k − 1, which nobody passes before every learner has read reduction k − 2 out of that set.
 
@@ -28,7 +32,9 @@ A learner that dies or stops answering is reported (`LearnerError`), never waite
 from __future__ import annotations
 
 import hashlib
+import tempfile
 import traceback
+from pathlib import Path
 from dataclasses import asdict, dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -37,6 +43,7 @@ import numpy as np
 import torch
 import torch.multiprocessing
 
+from model_export.graphs import CompactGraph
 from model_export.replay import ReplayBuffer, Transitions
 from model_export.td3 import TD3, TD3Config, UpdateInfo
 
@@ -99,25 +106,33 @@ class _SharedSum:
 
 
 def _learner_main(rank: int, control: Connection, sync: Connection, rows: torch.Tensor, config: dict[str, Any],
-                  bounds: tuple[float, float], threads: int, state: dict[str, Any]) -> None:
-    """A learner process other than 0: an equal agent, then one update per message until told to stop."""
+                  bounds: tuple[float, float], threads: int, state: dict[str, Any], replay_capacity: int,
+                  replay_file: str | None) -> None:
+    """A learner process other than 0: an equal agent and replay buffer, then one message at a time (a transition
+    to store, an update on slots of the buffer, a digest) until told to stop."""
     try:
         torch.set_num_threads(threads)
         agent = TD3(TD3Config(**config), a_min=bounds[0], a_max=bounds[1])
         agent.load_state_dict(state)
+        replay = ReplayBuffer.load(Path(replay_file)) if replay_file is not None else ReplayBuffer(replay_capacity)
         reduce = _SharedSum(rank, rows, [sync], lambda: "learner 0 (the trainer) has stopped")
-        control.send(("ready", parameter_digest(agent)))
+        control.send(("ready", parameter_digest(agent), replay.added))
+        last_next_state: CompactGraph | None = None
         while True:
             try:
                 message = control.recv()
             except EOFError:  # the trainer has gone: nothing left to do
                 return
-            if message[0] == "update":
-                _, transitions, noise, minibatch_size = message
-                agent.update(transitions.to_batch(), minibatch_size=minibatch_size, noise=torch.from_numpy(noise),
-                             reduce=reduce)
+            if message[0] == "add":
+                _, graph, actions, reward, omega, next_state, terminal = message
+                replay.add(last_next_state if graph is None else graph, actions, reward, omega, next_state, terminal)
+                last_next_state = next_state
+            elif message[0] == "update":
+                _, slots, noise, minibatch_size = message
+                agent.update(replay.gather(slots).to_batch(), minibatch_size=minibatch_size,
+                             noise=torch.from_numpy(noise), reduce=reduce)
             elif message[0] == "digest":
-                control.send(("digest", parameter_digest(agent)))
+                control.send(("digest", parameter_digest(agent), replay.added))
             elif message[0] == "stop":
                 return
             else:
@@ -151,21 +166,25 @@ def split_minibatch(indices: np.ndarray, learners: int, lead_share: float | None
 
 
 class ParallelLearners:
-    """`learners` processes sharing every TD3 update of `agent` (this process is learner 0; see module docs).
+    """`learners` processes sharing every TD3 update of `agent` on `replay` (this process is learner 0; see the
+    module docs).
 
-    Use as a context manager, or call `close`; `update` replaces `agent.update(buffer.sample(...))`, and a
-    training loop splits it into `prefetch` (before it acts) and `complete` (after it has stored the step).
-    `lead_share` is learner 0's fraction of each minibatch (`split_minibatch`; default an equal split): learner 0
-    also acts, steps the environment and gathers every share, so with 2 learners a share of 0.4 kept both cores
-    busier (busy 95 % / 90 % against 98 % / 82 % with equal shares, reference scenario, 2-core VM).
+    Use as a context manager, or call `close`. Transitions are stored with `add` (into `replay` and every
+    mirror; `replay.add` directly would leave the mirrors behind, which `check_in_step` detects); `update`
+    replaces `agent.update(replay.sample(...))`, and a training loop splits it into `prefetch` (before it acts)
+    and `complete` (after it has stored the step). `lead_share` is learner 0's fraction of each minibatch
+    (`split_minibatch`; default an equal split): learner 0 also acts and steps the environment, so with 2
+    learners a smaller share keeps both cores busier.
     """
 
-    def __init__(self, agent: TD3, learners: int, threads: int = 1, lead_share: float | None = None) -> None:
+    def __init__(self, agent: TD3, replay: ReplayBuffer, learners: int, threads: int = 1,
+                 lead_share: float | None = None) -> None:
         if learners < 2:
             raise ValueError(f"ParallelLearners needs at least 2 learners, got {learners}")
         if lead_share is not None and not 0.0 < lead_share < 1.0:
             raise ValueError(f"lead_share must be a fraction strictly between 0 and 1, got {lead_share}")
         self.agent = agent
+        self.replay = replay
         self.learners = learners
         self.lead_share = lead_share
         capacity = max(agent.critic_gradients.buffer.numel(), agent.actor_gradients.buffer.numel())
@@ -174,29 +193,37 @@ class ParallelLearners:
         self._controls: list[Connection] = []
         self._syncs: list[Connection] = []
         self._processes: list[Any] = []
+        self._last_next_state: CompactGraph | None = None
         state = agent.state_dict()
-        try:
-            for rank in range(1, learners):
-                control, control_child = context.Pipe()
-                sync, sync_child = context.Pipe()
-                process = context.Process(
-                    target=_learner_main, name=f"td3-learner-{rank}", daemon=True,
-                    args=(rank, control_child, sync_child, self._rows, asdict(agent.config),
-                          (agent.a_min, agent.a_max), threads, state))
-                process.start()
-                control_child.close()
-                sync_child.close()
-                self._controls.append(control)
-                self._syncs.append(sync)
-                self._processes.append(process)
-            own = parameter_digest(agent)
-            for rank, control in enumerate(self._controls, start=1):
-                reply = self._reply(rank, control, START_TIMEOUT_S, "starting")
-                if reply != ("ready", own):
-                    raise LearnerError(f"learner {rank} started with other parameters than learner 0")
-        except BaseException:
-            self.close()
-            raise
+        # A buffer that already holds transitions (a resumed run) reaches the mirrors as a file, read once.
+        with tempfile.TemporaryDirectory(prefix="td3-learners-") as directory:
+            replay_file = None
+            if replay.added > 0:
+                replay_file = str(Path(directory) / "replay.npz")
+                replay.save(Path(replay_file))
+            try:
+                for rank in range(1, learners):
+                    control, control_child = context.Pipe()
+                    sync, sync_child = context.Pipe()
+                    process = context.Process(
+                        target=_learner_main, name=f"td3-learner-{rank}", daemon=True,
+                        args=(rank, control_child, sync_child, self._rows, asdict(agent.config),
+                              (agent.a_min, agent.a_max), threads, state, replay.capacity, replay_file))
+                    process.start()
+                    control_child.close()
+                    sync_child.close()
+                    self._controls.append(control)
+                    self._syncs.append(sync)
+                    self._processes.append(process)
+                own = parameter_digest(agent)
+                for rank, control in enumerate(self._controls, start=1):
+                    reply = self._reply(rank, control, START_TIMEOUT_S, "starting")
+                    if reply != ("ready", own, replay.added):
+                        raise LearnerError(f"learner {rank} started with other parameters or another replay "
+                                           f"buffer than learner 0")
+            except BaseException:
+                self.close()
+                raise
         self._reduce = _SharedSum(0, self._rows, self._syncs, self._describe)
         self._pending: Prefetched | None = None
 
@@ -232,27 +259,30 @@ class ParallelLearners:
         """The minibatch's slots per learner (`split_minibatch` with this setup's learners and lead share)."""
         return split_minibatch(indices, self.learners, self.lead_share)
 
-    def prefetch(self, buffer: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> Prefetched:
-        """Draw the next update's minibatch as `buffer.sample(batch_size, rng)` would, and hand the other
-        learners their shares: they start on them at once, while this process acts and steps the environment
-        before it `complete`s the update with its own share (gathered here, so the minibatch is the buffer's
-        state now, whatever is stored in between)."""
+    def add(self, state: CompactGraph, actions: np.ndarray, reward: np.ndarray, omega: float,
+            next_state: CompactGraph, terminal: bool) -> None:
+        """`ReplayBuffer.add` on the replay buffer and on every mirror (a transition it refuses is sent nowhere)."""
+        self.replay.add(state, actions, reward, omega, next_state, terminal)
+        graph = None if state is self._last_next_state else state  # the mirror still holds it
+        self._last_next_state = next_state
+        self._send_all(("add", graph, actions, reward, omega, next_state, terminal))
+
+    def prefetch(self, batch_size: int, rng: np.random.Generator) -> Prefetched:
+        """Draw the next update's minibatch as `replay.sample(batch_size, rng)` would, and hand the other
+        learners their slots: they gather their shares and start on them at once, while this process acts and
+        steps the environment before it `complete`s the update with its own share (gathered here, so the
+        minibatch is the buffer's state now, whatever is stored in between; the mirrors store it after)."""
         if batch_size < self.learners:
             raise ValueError(f"batch size {batch_size} is smaller than the number of learners ({self.learners})")
         if self._pending is not None:
             raise RuntimeError("prefetch called again before the previous minibatch's update was completed")
-        shares = self.shares(buffer.draw(batch_size, rng))
-        # The other learners' shares first, so that they start while this one gathers its own share.
-        others: list[Transitions] = [buffer.gather(share) for share in shares[1:]]
-        node_counts = [buffer.next_state_vehicles(shares[0]), *(part.next_states.nodes.shape[0] for part in others)]
+        shares = self.shares(self.replay.draw(batch_size, rng))
+        node_counts = [self.replay.next_state_vehicles(share) for share in shares]
         noise = self.agent.target_noise(sum(node_counts))  # one draw for the minibatch, as a lone learner's
         noise_parts = noise.split(node_counts)
-        for rank, (control, part) in enumerate(zip(self._controls, others, strict=True), start=1):
-            try:
-                control.send(("update", part, noise_parts[rank].numpy(), batch_size))
-            except (BrokenPipeError, OSError):
-                raise LearnerError(f"learner {rank} has gone; {self._describe()}") from None
-        self._pending = Prefetched(buffer.gather(shares[0]), noise_parts[0], batch_size)
+        for rank, control in enumerate(self._controls, start=1):
+            self._send(rank, control, ("update", shares[rank], noise_parts[rank].numpy(), batch_size))
+        self._pending = Prefetched(self.replay.gather(shares[0]), noise_parts[0], batch_size)
         return self._pending
 
     def complete(self, prefetched: Prefetched) -> UpdateInfo:
@@ -263,20 +293,34 @@ class ParallelLearners:
         return self.agent.update(prefetched.own.to_batch(), minibatch_size=prefetched.batch_size,
                                  noise=prefetched.noise, reduce=self._reduce)
 
-    def update(self, buffer: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> UpdateInfo:
-        """One TD3 update on a minibatch drawn as `buffer.sample(batch_size, rng)` would draw it."""
-        return self.complete(self.prefetch(buffer, batch_size, rng))
+    def update(self, batch_size: int, rng: np.random.Generator) -> UpdateInfo:
+        """One TD3 update on a minibatch drawn as `replay.sample(batch_size, rng)` would draw it."""
+        return self.complete(self.prefetch(batch_size, rng))
+
+    def _send(self, rank: int, control: Connection, message: tuple[Any, ...]) -> None:
+        try:
+            control.send(message)
+        except (BrokenPipeError, OSError):
+            raise LearnerError(f"learner {rank} has gone; {self._describe()}") from None
+
+    def _send_all(self, message: tuple[Any, ...]) -> None:
+        for rank, control in enumerate(self._controls, start=1):
+            self._send(rank, control, message)
 
     def check_in_step(self) -> None:
-        """Raise LearnerError unless every learner holds exactly learner 0's parameters."""
+        """Raise LearnerError unless every learner holds exactly learner 0's parameters and as many
+        transitions."""
         if self._pending is not None:  # the others are inside that update, waiting for this process
             raise RuntimeError("check_in_step between prefetch and complete")
         own = parameter_digest(self.agent)
         for rank, control in enumerate(self._controls, start=1):
-            control.send(("digest",))
+            self._send(rank, control, ("digest",))
             reply = self._reply(rank, control, BARRIER_TIMEOUT_S, "comparing parameters")
-            if reply != ("digest", own):
+            if reply[:2] != ("digest", own):
                 raise LearnerError(f"learner {rank}'s parameters differ from learner 0's")
+            if reply[2] != self.replay.added:
+                raise LearnerError(f"learner {rank}'s replay buffer holds {reply[2]} transitions ever added, "
+                                   f"learner 0's {self.replay.added}: a transition was stored past `add`")
 
     def close(self) -> None:
         """Stop the other learners (idempotent)."""

@@ -158,51 +158,45 @@ class GraphTrunk(nn.Module):
         return trunk_packed(dict(self.named_parameters()), batch, node_input)
 
 
-def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """x [..., N, in] -> [..., N, out] for weight [..., out, in] and bias [..., out]; a leading head axis of the
-    parameters broadcasts (an x without one is shared by every head). One fused GEMM + bias either way."""
-    if weight.dim() == 2:
-        return F.linear(x, weight, bias)
-    weight_t = weight.transpose(-1, -2)
-    if bias is None:
-        return torch.matmul(x, weight_t)
-    return torch.baddbmm(bias.unsqueeze(-2), x.expand(weight.shape[0], *x.shape[-2:]), weight_t)
+TRUNK_PARAMETERS: tuple[str, ...] = (
+    "node_encoder.weight", "node_encoder.bias", "edge_encoder.weight", "edge_encoder.bias",
+    "omega_encoder.weight", "omega_encoder.bias", "conv1.self_weight", "conv1.relation_weight", "conv1.bias",
+    "conv2.root_weight", "conv2.relation_weight", "conv2.bias", "head.weight", "head.bias",
+    "decoder.weight", "decoder.bias")
+"""GraphTrunk's parameters in `named_parameters` order: the argument order of the packed pass."""
 
 
-class _RelationProduct(torch.autograd.Function):
-    """Σ_r-ready per-pair products: row p of relation r's block times W_r, for pairs grouped by relation.
+def _affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """x [H, N, in] (or [N, in], shared by the heads), weight [H, out, in], bias [H, out] -> [H, N, out]."""
+    if x.dim() == 2:
+        x = x.expand(weight.shape[0], *x.shape)
+    return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
 
-    pair_means [H, P, in], relation_weight [H, R, out, in], blocks ((r, start, end), …) -> [H, P, out].
-    One batched product per non-empty relation, each written straight into its rows of one output (and, in the
-    backward, into its rows of the input gradient and its slice of the weight gradient): a split + cat
-    formulation copies every [H, P, ·] tensor once more per pass and per backward (in the profile of an update,
-    `cat` took 13 % of its time, mostly here; 470 calls per 20 updates before, 170 after).
-    """
 
-    @staticmethod
-    def forward(ctx: Any, pair_means: torch.Tensor, relation_weight: torch.Tensor,
-                blocks: tuple[tuple[int, int, int], ...]) -> torch.Tensor:
-        ctx.save_for_backward(pair_means, relation_weight)
-        ctx.blocks = blocks
-        out = pair_means.new_empty(pair_means.shape[0], pair_means.shape[1], relation_weight.shape[-2])
+def _relation_product(means: torch.Tensor, weight: torch.Tensor, blocks: tuple[tuple[int, int, int], ...]
+                      ) -> torch.Tensor:
+    """Row p of relation r's block times W_r: means [H, P, in], weight [H, R, out, in] -> [H, P, out], one
+    batched product per non-empty relation written straight into its rows (no split and cat of the blocks)."""
+    out = means.new_empty(means.shape[0], means.shape[1], weight.shape[-2])
+    for relation, start, end in blocks:
+        torch.bmm(means[:, start:end], weight[:, relation].transpose(1, 2), out=out[:, start:end])
+    return out
+
+
+def _relation_product_backward(grad: torch.Tensor, means: torch.Tensor, weight: torch.Tensor,
+                               blocks: tuple[tuple[int, int, int], ...], need_weight: bool
+                               ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The input gradient [H, P, in] and, if asked, the weight gradient [H, R, out, in] (0 for relations without
+    pairs) of `_relation_product`."""
+    grad_means = torch.empty_like(means)
+    for relation, start, end in blocks:
+        torch.bmm(grad[:, start:end], weight[:, relation], out=grad_means[:, start:end])
+    grad_weight = None
+    if need_weight:
+        grad_weight = torch.zeros_like(weight)
         for relation, start, end in blocks:
-            torch.bmm(pair_means[:, start:end], relation_weight[:, relation].transpose(1, 2), out=out[:, start:end])
-        return out
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
-        pair_means, relation_weight = ctx.saved_tensors
-        grad = grad.contiguous()
-        grad_means = grad_weight = None
-        if ctx.needs_input_grad[0]:
-            grad_means = torch.empty_like(pair_means)
-            for relation, start, end in ctx.blocks:
-                torch.bmm(grad[:, start:end], relation_weight[:, relation], out=grad_means[:, start:end])
-        if ctx.needs_input_grad[1]:
-            grad_weight = torch.zeros_like(relation_weight)  # relations without pairs get no gradient
-            for relation, start, end in ctx.blocks:
-                torch.bmm(grad[:, start:end].transpose(1, 2), pair_means[:, start:end], out=grad_weight[:, relation])
-        return grad_means, grad_weight, None
+            torch.bmm(grad[:, start:end].transpose(1, 2), means[:, start:end], out=grad_weight[:, relation])
+    return grad_means, grad_weight
 
 
 def _relation_blocks(batch: PackedBatch) -> tuple[tuple[int, int, int], ...]:
@@ -211,22 +205,105 @@ def _relation_blocks(batch: PackedBatch) -> tuple[tuple[int, int, int], ...]:
     return tuple((r, offsets[r], offsets[r + 1]) for r in range(len(offsets) - 1) if offsets[r + 1] > offsets[r])
 
 
-def _combine_packed(x: torch.Tensor, pair_means: torch.Tensor, batch: PackedBatch, self_weight: torch.Tensor,
-                    relation_weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """`RelationalConv.combine` on a packed batch: x [..., V, in], pair_means [..., P, message] (the non-empty
-    means only), relation_weight [..., R, out, message] -> [..., V, out].
+_relu_backward = torch.ops.aten.threshold_backward  # grad · [out > 0], one kernel, given ReLU's output
 
-    Pairs are grouped by relation, so W_r is one matrix product over a contiguous block of rows (one batched
-    product for all heads); summing the products onto their targets gives Σ_r W_r mean_r, where an absent pair
-    is the dense pass's zero mean.
+
+class _PackedTrunk(torch.autograd.Function):
+    """GraphTrunk's packed pass with its backward written out (the arithmetic of the module docs).
+
+    Why by hand: the update is bound by per-op cost, and autograd records and replays ~120 ops per pass, each
+    with a node, saved tensors and an accumulation; written out, the backward skips what is not needed (the
+    edge and ω branches when only the input gradient is, the input gradient when only the weights' are), fuses
+    bias and sum into in-place products, and the forward runs without recording. Measured, one twin-critic
+    forward + backward on 128 reference graphs: 7.6 → 6.5 ms; the actor step through the frozen critic 7.0 →
+    6.2 ms. tests/test_packed.py checks it with gradcheck (both layouts, input and weight gradients) and
+    against autograd through the dense pass.
+
+    forward(batch, blocks, node_input [V, in], *parameters in TRUNK_PARAMETERS order, each [H, ...] or
+    headless) -> [H, V] (or [V] headless).
     """
-    headless = pair_means.dim() == 2
-    if headless:  # the actor: a head axis of 1, so that one product serves both
-        pair_means, relation_weight = pair_means.unsqueeze(0), relation_weight.unsqueeze(0)
-    per_pair = _RelationProduct.apply(pair_means, relation_weight, _relation_blocks(batch))  # [H, P, out]
-    if headless:
-        per_pair = per_pair.squeeze(0)
-    return F.relu(_linear(x, self_weight, bias) + batch.pair_to_target.apply(per_pair))
+
+    @staticmethod
+    def forward(ctx: Any, batch: PackedBatch, blocks: tuple[tuple[int, int, int], ...], node_input: torch.Tensor,
+                *parameters: torch.Tensor) -> torch.Tensor:
+        headless = parameters[0].dim() == 2  # the actor: a head axis of 1, so that one code path serves both
+        params = [p.unsqueeze(0) for p in parameters] if headless else list(parameters)
+        (node_w, node_b, edge_w, edge_b, omega_w, omega_b, conv1_self, conv1_rel, conv1_b,
+         conv2_root, conv2_rel, conv2_b, head_w, head_b, decoder_w, decoder_b) = params
+        hidden = node_w.shape[1]
+        nodes = _affine(node_input, node_w, node_b).relu_()  # [H, V, hidden]
+        edges = _affine(batch.edge_feat, edge_w, edge_b).relu_()  # [H, E, edge_hidden]
+        omega_code = _affine(batch.omega_pair, omega_w, omega_b).relu_()  # [H, G, hidden]
+        messages1 = torch.cat([batch.source_mean.product(nodes), batch.edge_mean.product(edges)], dim=-1)
+        # h = ReLU(Σ_r W_r mean_r + W_self x + b): the sum onto targets first, then the self term added in place.
+        h1 = batch.pair_to_target.product(_relation_product(messages1, conv1_rel, blocks))
+        h1.baddbmm_(nodes, conv1_self.transpose(1, 2)).add_(conv1_b.unsqueeze(1)).relu_()
+        messages2 = batch.source_mean.product(h1)
+        h2 = batch.pair_to_target.product(_relation_product(messages2, conv2_rel, blocks))
+        h2.baddbmm_(h1, conv2_root.transpose(1, 2)).add_(conv2_b.unsqueeze(1)).relu_()
+        # The ω half of the FF layer once per graph, broadcast to its nodes (as head_on_vehicles does).
+        omega_part = torch.baddbmm(head_b.unsqueeze(1), omega_code, head_w[..., hidden:].transpose(1, 2))
+        z = batch.graph_broadcast.product(omega_part)
+        z.baddbmm_(h2, head_w[..., :hidden].transpose(1, 2)).relu_()
+        out = torch.baddbmm(decoder_b.unsqueeze(1), z, decoder_w.transpose(1, 2)).squeeze(-1)  # [H, V]
+        ctx.batch, ctx.blocks, ctx.headless = batch, blocks, headless
+        ctx.save_for_backward(node_input, nodes, edges, omega_code, messages1, h1, messages2, h2, z, *params)
+        return out.squeeze(0) if headless else out
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        (node_input, nodes, edges, omega_code, messages1, h1, messages2, h2, z, node_w, node_b, edge_w, edge_b,
+         omega_w, omega_b, conv1_self, conv1_rel, conv1_b, conv2_root, conv2_rel, conv2_b, head_w, head_b,
+         decoder_w, decoder_b) = ctx.saved_tensors
+        batch, blocks = ctx.batch, ctx.blocks
+        need_input = ctx.needs_input_grad[2]
+        need_weights = any(ctx.needs_input_grad[3:])
+        heads, hidden = node_w.shape[0], node_w.shape[1]
+        grad_out = grad.reshape(heads, -1, 1)  # [H, V, 1]
+        grad_z = _relu_backward(grad_out * decoder_w, z, 0)  # [H, V, hidden]
+        grad_h2 = _relu_backward(torch.bmm(grad_z, head_w[..., :hidden]), h2, 0)
+        grad_pairs2 = batch.pair_to_target.product(grad_h2, transpose=True)
+        grad_messages2, grad_conv2_rel = _relation_product_backward(grad_pairs2, messages2, conv2_rel, blocks,
+                                                                    need_weights)
+        grad_h1 = batch.source_mean.product(grad_messages2, transpose=True)
+        grad_h1 = _relu_backward(grad_h1.baddbmm_(grad_h2, conv2_root), h1, 0)
+        grad_pairs1 = batch.pair_to_target.product(grad_h1, transpose=True)
+        grad_messages1, grad_conv1_rel = _relation_product_backward(grad_pairs1, messages1, conv1_rel, blocks,
+                                                                    need_weights)
+        grad_nodes = batch.source_mean.product(grad_messages1[..., :hidden], transpose=True)
+        grad_nodes = _relu_backward(grad_nodes.baddbmm_(grad_h1, conv1_self), nodes, 0)
+
+        grad_input = None
+        if need_input:
+            grad_input = torch.bmm(grad_nodes, node_w)  # [H, V, in]
+            if node_input.dim() == 2:  # one input shared by the heads
+                grad_input = grad_input.sum(0)
+        grad_params: list[torch.Tensor | None] = [None] * len(TRUNK_PARAMETERS)
+        if need_weights:
+            grad_omega_part = batch.graph_broadcast.product(grad_z, transpose=True)  # [H, G, hidden]
+            grad_omega = _relu_backward(torch.bmm(grad_omega_part, head_w[..., hidden:]), omega_code, 0)
+            grad_edges = _relu_backward(batch.edge_mean.product(grad_messages1[..., hidden:], transpose=True),
+                                        edges, 0)
+
+            def weight_grad(grad_rows: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+                """Σ over rows of grad ⊗ input, [H, out, in]; an input shared by the heads broadcasts."""
+                if rows.dim() == 2:
+                    rows = rows.expand(heads, *rows.shape)
+                return torch.bmm(grad_rows.transpose(1, 2), rows)
+
+            grad_params = [
+                weight_grad(grad_nodes, node_input), grad_nodes.sum(1),
+                weight_grad(grad_edges, batch.edge_feat), grad_edges.sum(1),
+                weight_grad(grad_omega, batch.omega_pair), grad_omega.sum(1),
+                weight_grad(grad_h1, nodes), grad_conv1_rel, grad_h1.sum(1),
+                weight_grad(grad_h2, h1), grad_conv2_rel, grad_h2.sum(1),
+                torch.cat([weight_grad(grad_z, h2), weight_grad(grad_omega_part, omega_code)], dim=-1),
+                grad_omega_part.sum(1),
+                weight_grad(grad_out, z), grad_out.sum(1),
+            ]
+            if ctx.headless:
+                grad_params = [g.squeeze(0) for g in grad_params]
+        return (None, None, grad_input, *grad_params)
 
 
 def trunk_packed(params: Mapping[str, torch.Tensor], batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
@@ -236,22 +313,9 @@ def trunk_packed(params: Mapping[str, torch.Tensor], batch: PackedBatch, node_in
     with parameters stacked on a leading head axis, computing every head in one pass (each op runs once for
     both heads: the update is bound by per-op overhead, not arithmetic). node_input [V, in] (shared by the
     heads) -> [V], or [H, V] with H heads. The same arithmetic as the dense pass, with the adjacency matmuls
-    replaced by the batch's sparse maps.
+    replaced by the batch's sparse maps; differentiable (`_PackedTrunk`).
     """
-    hidden = params["node_encoder.weight"].shape[-2]
-    nodes = F.relu(_linear(node_input, params["node_encoder.weight"], params["node_encoder.bias"]))  # [.., V, H]
-    edges = F.relu(_linear(batch.edge_feat, params["edge_encoder.weight"], params["edge_encoder.bias"]))
-    omega_code = F.relu(_linear(batch.omega_pair, params["omega_encoder.weight"], params["omega_encoder.bias"]))
-    messages1 = torch.cat([batch.source_mean.apply(nodes), batch.edge_mean.apply(edges)], dim=-1)  # [.., P, H+Eh]
-    h1 = _combine_packed(nodes, messages1, batch, params["conv1.self_weight"], params["conv1.relation_weight"],
-                         params["conv1.bias"])
-    h2 = _combine_packed(h1, batch.source_mean.apply(h1), batch, params["conv2.root_weight"],
-                         params["conv2.relation_weight"], params["conv2.bias"])
-    # The ω half of the FF layer once per graph, then broadcast to its nodes (as head_on_vehicles does).
-    weight = params["head.weight"]
-    omega_part = _linear(omega_code, weight[..., hidden:], params["head.bias"])  # [.., G, H]
-    z = F.relu(_linear(h2, weight[..., :hidden]) + batch.graph_broadcast.apply(omega_part))
-    return _linear(z, params["decoder.weight"], params["decoder.bias"]).squeeze(-1)
+    return _PackedTrunk.apply(batch, _relation_blocks(batch), node_input, *(params[name] for name in TRUNK_PARAMETERS))
 
 
 class Actor(GraphTrunk):

@@ -70,6 +70,27 @@ Reduce = Callable[[torch.Tensor], None]
 """Sums a flat f32 tensor over all learners in place, every learner getting the same bits (`learners.py`)."""
 
 
+class FlatParameters:
+    """A module's parameters as views into one flat buffer (in `module.parameters()` order).
+
+    The optimizer step, the norm clipping and the Polyak average are then a few ops over one vector, where a
+    loop over a module's 17 tensors (torch.optim's Python step, foreach norms, a `lerp_` per tensor) cost
+    ~1.2 ms of a 16.7 ms reference-scenario update (batch 128, one learner). Loading a state_dict copies into
+    the views, so the buffer stays the parameters' storage.
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        parameters = list(module.parameters())
+        self.buffer = torch.empty(sum(p.numel() for p in parameters))
+        offset = 0
+        with torch.no_grad():
+            for parameter in parameters:
+                view = self.buffer[offset: offset + parameter.numel()].view_as(parameter)
+                view.copy_(parameter)
+                parameter.data = view
+                offset += parameter.numel()
+
+
 class FlatGradients:
     """A module's gradients as views into one flat buffer, with one more element for the loss.
 
@@ -85,10 +106,60 @@ class FlatGradients:
         for parameter in parameters:
             parameter.grad = self.buffer[offset: offset + parameter.numel()].view_as(parameter)
             offset += parameter.numel()
+        self.gradient = self.buffer[:size]
         self.loss = self.buffer[size:]
 
     def zero(self) -> None:
         self.buffer.zero_()
+
+    def clip_norm_(self, max_norm: float) -> None:
+        """Scale the gradient to Euclidean norm ≤ `max_norm`, as `torch.nn.utils.clip_grad_norm_` does
+        (coefficient max_norm / (norm + 10⁻⁶), at most 1), over the one buffer."""
+        coefficient = (max_norm / (torch.linalg.vector_norm(self.gradient) + 1e-6)).clamp_(max=1.0)
+        self.gradient.mul_(coefficient)
+
+
+class FlatAdam:
+    """Adam (torch.optim.Adam without weight decay, its fused CPU kernel) on a flat parameter buffer.
+
+    The kernel is the one `torch.optim.Adam(fused=True)` runs (tests/test_td3.py checks the same bits), called
+    once on the one buffer: torch.optim's Python `step` around it cost 2.5× the kernel (280 against 110 µs for
+    the critic's 198k parameters).
+    """
+
+    def __init__(self, parameters: FlatParameters, gradients: FlatGradients, lr: float,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        if parameters.buffer.shape != gradients.gradient.shape:
+            raise ValueError(f"parameters {list(parameters.buffer.shape)} and gradients "
+                             f"{list(gradients.gradient.shape)} differ")
+        self.parameters = parameters.buffer
+        self.gradient = gradients.gradient
+        self.lr, self.betas, self.eps = float(lr), (float(betas[0]), float(betas[1])), float(eps)
+        self.steps = torch.zeros(())  # a tensor, as the kernel takes it
+        self.exp_avg = torch.zeros_like(self.parameters)
+        self.exp_avg_sq = torch.zeros_like(self.parameters)
+
+    def step(self) -> None:
+        self.steps.add_(1.0)
+        torch._fused_adam_([self.parameters], [self.gradient], [self.exp_avg], [self.exp_avg_sq], [],
+                           [self.steps], lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
+                           weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"steps": int(self.steps.item()), "exp_avg": self.exp_avg.clone(),
+                "exp_avg_sq": self.exp_avg_sq.clone(), "lr": self.lr, "betas": self.betas, "eps": self.eps}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for name in ("exp_avg", "exp_avg_sq"):
+            if tuple(state[name].shape) != tuple(self.exp_avg.shape):
+                raise ValueError(f"optimizer state {name}: expected shape {list(self.exp_avg.shape)}, "
+                                 f"got {list(state[name].shape)}")
+        if (state["lr"], tuple(state["betas"]), state["eps"]) != (self.lr, self.betas, self.eps):
+            raise ValueError(f"optimizer state made with lr {state['lr']}, betas {state['betas']}, eps "
+                             f"{state['eps']}; this one has {self.lr}, {self.betas}, {self.eps}")
+        self.steps.fill_(float(state["steps"]))
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])
 
 
 def graph_sizes(batch: PackedBatch) -> torch.Tensor:
@@ -96,11 +167,9 @@ def graph_sizes(batch: PackedBatch) -> torch.Tensor:
     return torch.bincount(batch.graph_index, minlength=batch.num_graphs)
 
 
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+def soft_update(target: FlatParameters, source: FlatParameters, tau: float) -> None:
     """θ' ← τ·θ + (1 − τ)·θ'."""
-    with torch.no_grad():
-        for target_param, param in zip(target.parameters(), source.parameters(), strict=True):
-            target_param.lerp_(param, tau)
+    target.buffer.lerp_(source.buffer, tau)
 
 
 class TD3:
@@ -119,12 +188,13 @@ class TD3:
             self.critic = TwinCritic(a_min=a_min, a_max=a_max)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        # fused: the same Adam in one kernel over all parameters; on CPU the default is a per-parameter loop
-        # of ~10 ops each, measured 2.7× slower for the critic's step.
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True)
+        self.actor_parameters, self.actor_target_parameters = FlatParameters(self.actor), FlatParameters(self.actor_target)
+        self.critic_parameters = FlatParameters(self.critic)
+        self.critic_target_parameters = FlatParameters(self.critic_target)
         self.critic_gradients = FlatGradients(self.critic)
         self.actor_gradients = FlatGradients(self.actor)
+        self.actor_optimizer = FlatAdam(self.actor_parameters, self.actor_gradients, config.actor_lr)
+        self.critic_optimizer = FlatAdam(self.critic_parameters, self.critic_gradients, config.critic_lr)
         # Target policy smoothing noise has its own generator so that it is part of the checkpoint.
         self.noise_generator = torch.Generator().manual_seed(seed)
         self.critic_updates = 0
@@ -176,7 +246,7 @@ class TD3:
         q1, q2 = self.critic(batch.states, batch.actions)
         critic_loss = ((q1 - target_q).square().sum() + (q2 - target_q).square().sum()) / size
         self._step(critic_loss, self.critic_gradients, reduce)
-        torch.nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.critic_grad_norm, foreach=True)
+        self.critic_gradients.clip_norm_(cfg.critic_grad_norm)
         self.critic_optimizer.step()
         critic_loss_value = self.critic_gradients.loss.item()
         self.critic_updates += 1
@@ -189,8 +259,8 @@ class TD3:
             self._step(actor_loss, self.actor_gradients, reduce)
             self.actor_optimizer.step()
             self.critic.requires_grad_(True)
-            soft_update(self.critic_target, self.critic, cfg.tau)
-            soft_update(self.actor_target, self.actor, cfg.tau)
+            soft_update(self.critic_target_parameters, self.critic_parameters, cfg.tau)
+            soft_update(self.actor_target_parameters, self.actor_parameters, cfg.tau)
             actor_loss_value = self.actor_gradients.loss.item()
         return UpdateInfo(critic_loss_value, actor_loss_value)
 

@@ -37,7 +37,8 @@ eager torch's per-op cost (~6–8 ms fixed per update) and 0.76 GFLOP of matrix 
 scenario: 4.9 GFLOP, where two learners gain 1.9×); details and the benchmark in model-export/README.md (`python
 -m model_export.bench_networks`). `training.csv` splits each interval's wall time into acting, `env.step` and
 learning (`act_s`, `env_s`, `learn_s`): learning is ~88 % of a step. `--env-sumo libsumo` trains the same run
-bit-identically, ~3 % faster.
+bit-identically, ~3 % faster. Later code (flat optimizers, the packed trunk's own backward, replay mirrors in the
+learners) cut learning per step by ~16 % in 5k-step windows; not yet timed as a whole run.
 """
 
 from __future__ import annotations
@@ -79,7 +80,8 @@ EVAL_PARITY_TOLERANCE = 1e-4
 """torch vs onnxruntime, m/s², for the ONNX files of in-training evaluations. Looser than the shipped export's
 1e-5: as training grows the activations, float32 summation order alone reaches ~1.4e-5 on random scenes (it
 stopped a run at step 95k), and an evaluation is judged by the RSU runtime's own outputs anyway."""
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: the optimizers' state is one flat buffer per network (td3.FlatAdam); 1 was torch.optim.Adam's."""
 TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
                     "critic_loss", "actor_loss", "updates", "eval_wall_s", "best", "act_s", "env_s", "learn_s")
 EPISODE_COLUMNS = ("episode", "start_step", "steps", "seed", "sumo_seed", "omega", "return", "r_eff", "r_env",
@@ -365,7 +367,7 @@ def train(args: argparse.Namespace) -> RunState:
         return wall_before + time.perf_counter() - process_start
 
     # Started after a resume has loaded the agent: the other learners begin as copies of it.
-    learners = (ParallelLearners(agent, args.learners, args.threads, args.lead_share) if args.learners > 1
+    learners = (ParallelLearners(agent, buffer, args.learners, args.threads, args.lead_share) if args.learners > 1
                 else None)
 
     def evaluate_and_checkpoint() -> None:
@@ -439,7 +441,7 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             # learners, handed out) now, the other learners work on their shares while this one acts.
             prefetched: Prefetched | Transitions | None = None
             if run.step >= args.start_steps and len(buffer) > 0:
-                prefetched = (learners.prefetch(buffer, args.batch_size, rng) if learners is not None
+                prefetched = (learners.prefetch(args.batch_size, rng) if learners is not None
                               else buffer.gather(buffer.draw(args.batch_size, rng)))
             started = time.perf_counter()
             if run.step < args.start_steps:
@@ -452,8 +454,8 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             observation, reward, terminated, truncated, info = env.step(full)
             next_state = to_graph(observation)
             stepped = time.perf_counter()
-            if n > 0:  # with no vehicle there was no decision to learn from
-                buffer.add(state, actions, reward, omega, next_state, terminated)
+            if n > 0:  # with no vehicle there was no decision to learn from (the learners' mirrors too)
+                (learners or buffer).add(state, actions, reward, omega, next_state, terminated)
             run.step += 1
             if prefetched is not None:
                 update = (learners.complete(prefetched) if isinstance(prefetched, Prefetched)

@@ -29,10 +29,10 @@ def test_two_learners_give_one_learners_update(buffer: ReplayBuffer, lead_share:
     config = small_config()
     lone, shared = TD3(config, seed=11), TD3(config, seed=11)
     lone_rng, shared_rng = np.random.default_rng(3), np.random.default_rng(3)
-    with ParallelLearners(shared, learners=2, lead_share=lead_share) as learners:
+    with ParallelLearners(shared, buffer, learners=2, lead_share=lead_share) as learners:
         for _ in range(4):
             expected = lone.update(buffer.sample(config.batch_size, lone_rng))
-            got = learners.update(buffer, config.batch_size, shared_rng)
+            got = learners.update(config.batch_size, shared_rng)
             assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
             # The gradients themselves (Adam would hide a gradient off by a constant factor in the parameters).
             torch.testing.assert_close(shared.critic_gradients.buffer, lone.critic_gradients.buffer,
@@ -55,13 +55,13 @@ def test_two_learners_give_one_learners_update(buffer: ReplayBuffer, lead_share:
 def test_an_odd_minibatch_splits_and_a_too_small_one_is_refused(buffer: ReplayBuffer) -> None:
     config = small_config()
     lone, shared = TD3(config, seed=2), TD3(config, seed=2)
-    with ParallelLearners(shared, learners=2) as learners:
+    with ParallelLearners(shared, buffer, learners=2) as learners:
         assert [len(s) for s in learners.shares(np.arange(3))] == [2, 1]
         expected = lone.update(buffer.sample(3, np.random.default_rng(0)))
-        got = learners.update(buffer, 3, np.random.default_rng(0))
+        got = learners.update(3, np.random.default_rng(0))
         assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
         with pytest.raises(ValueError, match="smaller than the number of learners"):
-            learners.update(buffer, 1, np.random.default_rng(0))
+            learners.update(1, np.random.default_rng(0))
 
 
 def test_minibatch_shares() -> None:
@@ -74,7 +74,7 @@ def test_minibatch_shares() -> None:
     assert [len(s) for s in split_minibatch(slots, 3, 0.99)] == [8, 1, 1]
     assert np.array_equal(np.concatenate(split_minibatch(slots, 3, 0.4)), slots)
     with pytest.raises(ValueError, match="lead_share must be a fraction strictly between 0 and 1"):
-        ParallelLearners(TD3(small_config()), learners=2, lead_share=1.0)
+        ParallelLearners(TD3(small_config()), ReplayBuffer(10), learners=2, lead_share=1.0)
 
 
 def test_a_prefetched_minibatch_is_the_buffer_as_it_was(buffer: ReplayBuffer) -> None:
@@ -89,13 +89,13 @@ def test_a_prefetched_minibatch_is_the_buffer_as_it_was(buffer: ReplayBuffer) ->
     assert 0 in split_minibatch(slots, 2, 0.6)[0]  # the overwritten slot is in this process's own share
     expected = lone.update(small.gather(slots).to_batch())
     lone_rng.integers(0, len(small), size=config.batch_size)
-    with ParallelLearners(shared, learners=2, lead_share=0.6) as learners:
-        prefetched = learners.prefetch(small, config.batch_size, shared_rng)
+    with ParallelLearners(shared, small, learners=2, lead_share=0.6) as learners:
+        prefetched = learners.prefetch(config.batch_size, shared_rng)
         with pytest.raises(RuntimeError, match="before the previous minibatch's update was completed"):
-            learners.prefetch(small, config.batch_size, shared_rng)
+            learners.prefetch(config.batch_size, shared_rng)
         with pytest.raises(RuntimeError, match="between prefetch and complete"):
             learners.check_in_step()
-        fill(small, np.random.default_rng(7), 1)
+        fill(learners, np.random.default_rng(7), 1)  # stored as the trainer stores: buffer and mirror
         got = learners.complete(prefetched)
         assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
         torch.testing.assert_close(shared.critic_gradients.buffer, lone.critic_gradients.buffer, rtol=1e-4, atol=1e-7)
@@ -105,9 +105,33 @@ def test_a_prefetched_minibatch_is_the_buffer_as_it_was(buffer: ReplayBuffer) ->
     assert shared_rng.integers(1 << 30) == lone_rng.integers(1 << 30)
 
 
+def test_the_mirrors_follow_every_add_and_a_stray_one_is_detected() -> None:
+    """The other learners gather their shares from mirrors of the buffer: transitions stored with `add` (here
+    wrapping a small buffer around, so slots are overwritten) keep the updates equal to a lone learner's on the
+    buffer itself; one stored past `add` is reported."""
+    small = ReplayBuffer(40)
+    fill(small, np.random.default_rng(1), 25)  # reaches the mirror as a file
+    config = small_config()
+    lone, shared = TD3(config, seed=13), TD3(config, seed=13)
+    lone_rng, shared_rng = np.random.default_rng(2), np.random.default_rng(2)
+    with ParallelLearners(shared, small, learners=2, lead_share=0.4) as learners:
+        for round_ in range(3):
+            fill(learners, np.random.default_rng(10 + round_), 12)
+            expected = lone.update(small.sample(config.batch_size, lone_rng))
+            got = learners.update(config.batch_size, shared_rng)
+            assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
+            torch.testing.assert_close(shared.critic_gradients.buffer, lone.critic_gradients.buffer,
+                                       rtol=1e-4, atol=1e-7)
+        assert small.added == 25 + 36 and len(small) == 40
+        learners.check_in_step()
+        fill(small, np.random.default_rng(20), 1)
+        with pytest.raises(LearnerError, match="stored past `add`"):
+            learners.check_in_step()
+
+
 def test_a_learner_out_of_step_is_detected(buffer: ReplayBuffer) -> None:
     agent = TD3(small_config(), seed=4)
-    with ParallelLearners(agent, learners=2) as learners:
+    with ParallelLearners(agent, buffer, learners=2) as learners:
         learners.check_in_step()
         with torch.no_grad():
             next(agent.actor.parameters()).add_(1e-3)
@@ -116,14 +140,14 @@ def test_a_learner_out_of_step_is_detected(buffer: ReplayBuffer) -> None:
 
 
 def test_a_learner_that_dies_is_reported_not_waited_for(buffer: ReplayBuffer) -> None:
-    with ParallelLearners(TD3(small_config(), seed=4), learners=2) as learners:
+    with ParallelLearners(TD3(small_config(), seed=4), buffer, learners=2) as learners:
         worker = learners._processes[0]
         worker.kill()
         worker.join(10)
         with pytest.raises(LearnerError, match=r"learner 1 (has gone|exited with code -9)"):
-            learners.update(buffer, 32, np.random.default_rng(0))
+            learners.update(32, np.random.default_rng(0))
 
 
 def test_one_learner_is_not_a_parallel_setup() -> None:
     with pytest.raises(ValueError, match="at least 2"):
-        ParallelLearners(TD3(small_config()), learners=1)
+        ParallelLearners(TD3(small_config()), ReplayBuffer(10), learners=1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -10,8 +11,8 @@ import torch
 
 from conftest import run_actor
 from model_export import contract
-from model_export.graphs import EDGE_DTYPE, CompactGraph, PackedBatch, pack
-from model_export.networks import Actor, GraphTrunk, TwinCritic, _RelationProduct, trunk_packed
+from model_export.graphs import EDGE_DTYPE, CompactGraph, CsrIndex, PackedBatch, SparseMap, pack
+from model_export.networks import TRUNK_PARAMETERS, Actor, GraphTrunk, TwinCritic, trunk_packed
 from model_export.scenes import Scene, load_scenes, random_scene
 
 GOLDEN_SCENES = Path(__file__).resolve().parents[2] / "onnx" / "golden" / "scenes.json"
@@ -187,22 +188,52 @@ def test_packed_gradients_equal_dense_gradients(rng: np.random.Generator) -> Non
         torch.testing.assert_close(packed[name], p.grad, rtol=1e-4, atol=1e-5, msg=name)
 
 
-def test_relation_product_gradients() -> None:
-    """The per-relation product's hand-written backward (rows written in place, no split/cat) is the true
-    gradient, for every input, with a relation that has no pairs, and when only one input needs it."""
-    torch.manual_seed(3)
-    blocks = ((0, 0, 3), (2, 3, 4), (3, 4, 9))  # relation 1 has no pairs
-    means = torch.randn(2, 9, 5, dtype=torch.float64, requires_grad=True)
-    weight = torch.randn(2, 4, 3, 5, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda m, w: _RelationProduct.apply(m, w, blocks), (means, weight))
-    expected = torch.cat([means[:, a:b] @ weight[:, r].transpose(1, 2) for r, a, b in blocks], dim=1)
-    torch.testing.assert_close(_RelationProduct.apply(means, weight, blocks), expected)
-    _RelationProduct.apply(means, weight, blocks).sum().backward()
-    assert weight.grad is not None and torch.all(weight.grad[:, 1] == 0)
-    frozen = weight.detach()
-    means.grad = None
-    _RelationProduct.apply(means, frozen, blocks).sum().backward()  # the actor step through a frozen critic
-    assert means.grad is not None and frozen.grad is None
+def _in_double(batch: PackedBatch) -> PackedBatch:
+    """The batch with float64 features and map weights (gradcheck needs double precision)."""
+    def csr(index: CsrIndex) -> CsrIndex:
+        return CsrIndex(index.offsets, index.indices, None if index.weights is None else index.weights.double(),
+                        index.shape)
+
+    def sparse(sparse_map: SparseMap) -> SparseMap:
+        return SparseMap(csr(sparse_map.matrix), csr(sparse_map.transpose))
+
+    return dataclasses.replace(
+        batch, nodes=batch.nodes.double(), edge_feat=batch.edge_feat.double(), omega=batch.omega.double(),
+        omega_pair=batch.omega_pair.double(), pair_inv_degree=batch.pair_inv_degree.double(),
+        **{name: sparse(getattr(batch, name))
+           for name in ("source_mean", "edge_mean", "pair_to_target", "graph_mean", "graph_broadcast")})
+
+
+@pytest.mark.parametrize("heads", [None, 2])
+def test_packed_trunk_backward_is_the_true_gradient(rng: np.random.Generator, heads: int | None) -> None:
+    """The packed trunk's hand-written backward (networks._PackedTrunk) against finite differences: every
+    parameter, the input, one head or two stacked, a relation without pairs, an empty graph; and with the
+    parameters frozen (the actor step through the critic), the input gradient alone."""
+    torch.manual_seed(5)
+    trunk = GraphTrunk(contract.NODE_FEATURES + 1, hidden=4, edge_hidden=3, relations=contract.RELATIONS,
+                       decoder_gain=1.0).double()
+    graphs = [compact_from_scene(random_scene(rng, "g", vehicles=v, edge_probability=0.5)) for v in (3, 0, 5, 2)]
+    batch = _in_double(pack(graphs))
+    assert any(batch.relation_offsets[r] == batch.relation_offsets[r + 1] for r in range(contract.RELATIONS))
+    node_input = torch.randn(batch.num_nodes, contract.NODE_FEATURES + 1, dtype=torch.float64, requires_grad=True)
+    names = list(TRUNK_PARAMETERS)
+    assert names == [name for name, _ in trunk.named_parameters()]
+    base = [trunk.get_parameter(name).detach() for name in names]
+    if heads is not None:  # two different heads, as the twin critic stacks them
+        base = [torch.stack([p, p + 0.1 * torch.randn_like(p)]) for p in base]
+    params = [p.clone().requires_grad_(True) for p in base]
+
+    def run(x: torch.Tensor, *values: torch.Tensor) -> torch.Tensor:
+        return trunk_packed(dict(zip(names, values, strict=True)), batch, x)
+
+    assert torch.autograd.gradcheck(run, (node_input, *params))
+    out = run(node_input, *params)
+    assert out.shape == ((batch.num_nodes,) if heads is None else (heads, batch.num_nodes))
+    out.sum().backward()
+    empty = [r for r in range(contract.RELATIONS) if batch.relation_offsets[r] == batch.relation_offsets[r + 1]]
+    assert torch.all(params[names.index("conv1.relation_weight")].grad[..., empty, :, :] == 0)
+    frozen = [p.detach() for p in params]
+    assert torch.autograd.gradcheck(lambda x: run(x, *frozen), (node_input,))
 
 
 # --- twin critic ---------------------------------------------------------------------------------------------

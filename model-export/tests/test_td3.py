@@ -3,6 +3,7 @@ persistence and memory."""
 
 from __future__ import annotations
 
+import copy
 import tracemalloc
 from pathlib import Path
 
@@ -78,6 +79,37 @@ def test_policy_delay(buffer: ReplayBuffer) -> None:
         actor_changed.append((info.actor_loss is not None, not same(before, parameters(agent.actor))))
     assert actor_changed == [(False, False), (False, False), (True, True)] * 3
     assert agent.critic_updates == 9
+
+
+def test_flat_adam_and_clipping_are_torchs(buffer: ReplayBuffer) -> None:
+    """The flat-buffer Adam step and norm clipping give the bits of torch.optim.Adam(fused=True) and
+    clip_grad_norm_ on the module's own tensors (FlatParameters keeps the module's parameters as views)."""
+    agent = TD3(small_config(), seed=3)
+    twin = TD3(small_config(), seed=3)
+    # The twin's critic trained by torch's own optimizer and clipping on separate tensors.
+    reference = copy.deepcopy(twin.critic)
+    optimizer = torch.optim.Adam(reference.parameters(), lr=agent.config.critic_lr, fused=True)
+    batch = buffer.batch(np.arange(32))
+    for step in range(4):
+        target = agent.td_target(batch, torch.zeros(batch.next_states.num_nodes))
+        q1, q2 = agent.critic(batch.states, batch.actions)
+        agent.critic_gradients.zero()
+        (1e3 * ((q1 - target).square().mean() + (q2 - target).square().mean())).backward()  # large: clips
+        for theirs, ours in zip(reference.parameters(), agent.critic.parameters(), strict=True):
+            theirs.grad = ours.grad.clone()
+        norm_before = torch.linalg.vector_norm(agent.critic_gradients.gradient).item()
+        assert norm_before > agent.config.critic_grad_norm
+        agent.critic_gradients.clip_norm_(agent.config.critic_grad_norm)
+        torch.nn.utils.clip_grad_norm_(reference.parameters(), agent.config.critic_grad_norm)
+        for theirs, ours in zip(reference.parameters(), agent.critic.parameters(), strict=True):
+            torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-5, atol=1e-6)  # norm summed in another order
+            theirs.grad.copy_(ours.grad)  # the same gradient into both optimizers: the steps must be equal
+        agent.critic_optimizer.step()
+        optimizer.step()
+        for theirs, ours in zip(reference.parameters(), agent.critic.parameters(), strict=True):
+            assert torch.equal(ours.detach(), theirs.detach()), step
+    assert float(torch.linalg.vector_norm(agent.critic_gradients.gradient)) == pytest.approx(
+        agent.config.critic_grad_norm, rel=1e-5)
 
 
 def test_rewards_are_scalarised_with_the_stored_omega() -> None:
@@ -218,8 +250,16 @@ def test_state_dict_round_trip_gives_identical_updates(buffer: ReplayBuffer) -> 
         a.update(batch)
     b = TD3(small_config(), seed=99)
     b.load_state_dict(a.state_dict())
+    # Loading copied into the flat buffers (td3.FlatParameters): the modules still read them.
+    assert torch.equal(b.critic_parameters.buffer, a.critic_parameters.buffer)
+    assert b.critic_optimizer.steps.item() == a.critic_optimizer.steps.item() == 3
     for _ in range(3):
         assert a.update(batch) == b.update(batch)
+    assert same(parameters(b.actor_target), parameters(a.actor_target))
+    state = a.state_dict()
+    state["critic_optimizer"]["exp_avg"] = state["critic_optimizer"]["exp_avg"][:-1]
+    with pytest.raises(ValueError, match="optimizer state exp_avg: expected shape"):
+        b.load_state_dict(state)
     assert same(parameters(a.actor), parameters(b.actor))
     assert same(parameters(a.critic_target), parameters(b.critic_target))
     with pytest.raises(ValueError, match="checkpoint was made with"):

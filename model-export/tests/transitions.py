@@ -6,6 +6,7 @@ import numpy as np
 
 from model_export import contract
 from model_export.graphs import EDGE_DTYPE, CompactGraph
+from model_export.learners import ParallelLearners
 from model_export.replay import ReplayBuffer
 from model_export.td3 import TD3Config
 
@@ -31,8 +32,8 @@ def random_graph(rng: np.random.Generator, omega: float, nodes: int | None = Non
     return graph
 
 
-def fill(buffer: ReplayBuffer, rng: np.random.Generator, transitions: int, episode_length: int = 8) -> None:
-    """Episodes of chained graphs (s' of one step is s of the next), one ω per episode."""
+def fill(buffer: ReplayBuffer | ParallelLearners, rng: np.random.Generator, transitions: int, episode_length: int = 8) -> None:
+    """Episodes of chained graphs (s' of one step is s of the next), one ω per episode, stored with `add`."""
     added = 0
     while added < transitions:
         omega = float(np.float32(rng.uniform()))
