@@ -34,9 +34,9 @@ from __future__ import annotations
 import hashlib
 import tempfile
 import traceback
-from pathlib import Path
 from dataclasses import asdict, dataclass
 from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any
 
 import numpy as np

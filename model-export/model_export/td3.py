@@ -70,6 +70,15 @@ Reduce = Callable[[torch.Tensor], None]
 """Sums a flat f32 tensor over all learners in place, every learner getting the same bits (`learners.py`)."""
 
 
+def _views(buffer: torch.Tensor, like: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Consecutive views of `buffer` shaped as the tensors of `like`, from its start."""
+    views, offset = [], 0
+    for tensor in like:
+        views.append(buffer[offset: offset + tensor.numel()].view_as(tensor))
+        offset += tensor.numel()
+    return views
+
+
 class FlatParameters:
     """A module's parameters as views into one flat buffer (in `module.parameters()` order).
 
@@ -82,13 +91,10 @@ class FlatParameters:
     def __init__(self, module: nn.Module) -> None:
         parameters = list(module.parameters())
         self.buffer = torch.empty(sum(p.numel() for p in parameters))
-        offset = 0
         with torch.no_grad():
-            for parameter in parameters:
-                view = self.buffer[offset: offset + parameter.numel()].view_as(parameter)
+            for parameter, view in zip(parameters, _views(self.buffer, parameters), strict=True):
                 view.copy_(parameter)
                 parameter.data = view
-                offset += parameter.numel()
 
 
 class FlatGradients:
@@ -102,10 +108,8 @@ class FlatGradients:
         parameters = list(module.parameters())
         size = sum(p.numel() for p in parameters)
         self.buffer = torch.zeros(size + 1)
-        offset = 0
-        for parameter in parameters:
-            parameter.grad = self.buffer[offset: offset + parameter.numel()].view_as(parameter)
-            offset += parameter.numel()
+        for parameter, view in zip(parameters, _views(self.buffer, parameters), strict=True):
+            parameter.grad = view
         self.gradient = self.buffer[:size]
         self.loss = self.buffer[size:]
 
