@@ -35,4 +35,6 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/pip install -q --disable-pip-version-check -e 'model-export[test,bench]' "$SUMO_PIN"
   echo "$want" > "$stamp"
 fi
+# The packed trunk's C++ half, compiled once into torch's extension cache (~30 s; a no-op when unchanged).
+.venv/bin/python -c "from model_export import native; native.main()"
 echo "setup done"

@@ -90,10 +90,12 @@ class CompactGraph:
 #
 # A training step runs the networks on 256 variable-size graphs at once. Padding them to N_MAX would multiply the
 # work by up to (N_MAX / n)², so the batch is packed instead: the graphs' nodes and edges concatenated, with every
-# gather / scatter of the message passing expressed as a sparse matrix built once per batch here. The product
-# runs as an EmbeddingBag (a weighted sum of the rows a CSR row names): on one CPU thread it measured 4–7× faster
-# than torch.sparse.mm on the same CSR matrix (which zero-fills and copies its result) and far faster than
-# index_select + index_add_; the backward is the same kernel on the precomputed transpose.
+# gather / scatter of the message passing expressed as a sparse matrix built once per batch here. The packed
+# trunk applies them in C++ (csrc/packed_trunk.cpp: one loop over the CSR rows, writing into slices of its
+# output); `SparseMap.apply`, for the few products outside the trunk (the critic's mean over a graph's nodes),
+# runs as an EmbeddingBag (a weighted sum of the rows a CSR row names), which on one CPU thread measured 4–7×
+# faster than torch.sparse.mm on the same CSR matrix and far faster than index_select + index_add_; its
+# backward is the same kernel on the precomputed transpose.
 
 
 @dataclass(frozen=True)
@@ -152,7 +154,7 @@ class SparseMap:
 
     matrix: CsrIndex  # [rows, cols]
     transpose: CsrIndex  # [cols, rows]
-    # Block-diagonal copies per head count, built on first use (the twin critic applies every map to 2 heads).
+    # Block-diagonal copies per head count, built on first use (`apply` on the twin critic's 2 heads).
     _stacked: dict[int, tuple[CsrIndex, CsrIndex]] = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -169,15 +171,6 @@ class SparseMap:
         matrix, transpose = self._heads(x.shape[0])
         flat = _SparseProduct.apply(matrix, transpose, x.contiguous().view(-1, x.shape[-1]))
         return flat.view(x.shape[0], rows, x.shape[-1])
-
-    def product(self, x: torch.Tensor, transpose: bool = False) -> torch.Tensor:
-        """A x (or Aᵀ x) on every head, outside autograd (the packed trunk's own backward uses it):
-        x [H, cols, K] -> [H, rows, K] (rows and cols swapped for Aᵀ)."""
-        rows, cols = self.shape[::-1] if transpose else self.shape
-        if x.dim() != 3 or x.shape[1] != cols:
-            raise ValueError(f"SparseMap {list(self.shape)}{'ᵀ' if transpose else ''} applied to {list(x.shape)}")
-        matrix = self._heads(x.shape[0])[1 if transpose else 0]
-        return matrix.apply(x.contiguous().view(-1, x.shape[-1])).view(x.shape[0], rows, x.shape[-1])
 
     def _heads(self, heads: int) -> tuple[CsrIndex, CsrIndex]:
         """The map and its transpose as block-diagonal copies for `heads` heads (built once per head count)."""

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model_export import contract
+from model_export import contract, native
 from model_export.graphs import PackedBatch
 
 
@@ -166,144 +166,71 @@ TRUNK_PARAMETERS: tuple[str, ...] = (
 """GraphTrunk's parameters in `named_parameters` order: the argument order of the packed pass."""
 
 
-def _affine(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """x [H, N, in] (or [N, in], shared by the heads), weight [H, out, in], bias [H, out] -> [H, N, out]."""
-    if x.dim() == 2:
-        x = x.expand(weight.shape[0], *x.shape)
-    return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-
-
-def _relation_product(means: torch.Tensor, weight: torch.Tensor, blocks: tuple[tuple[int, int, int], ...]
-                      ) -> torch.Tensor:
-    """Row p of relation r's block times W_r: means [H, P, in], weight [H, R, out, in] -> [H, P, out], one
-    batched product per non-empty relation written straight into its rows (no split and cat of the blocks)."""
-    out = means.new_empty(means.shape[0], means.shape[1], weight.shape[-2])
-    for relation, start, end in blocks:
-        torch.bmm(means[:, start:end], weight[:, relation].transpose(1, 2), out=out[:, start:end])
-    return out
-
-
-def _relation_product_backward(grad: torch.Tensor, means: torch.Tensor, weight: torch.Tensor,
-                               blocks: tuple[tuple[int, int, int], ...], need_weight: bool
-                               ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The input gradient [H, P, in] and, if asked, the weight gradient [H, R, out, in] (0 for relations without
-    pairs) of `_relation_product`."""
-    grad_means = torch.empty_like(means)
-    for relation, start, end in blocks:
-        torch.bmm(grad[:, start:end], weight[:, relation], out=grad_means[:, start:end])
-    grad_weight = None
-    if need_weight:
-        grad_weight = torch.zeros_like(weight)
-        for relation, start, end in blocks:
-            torch.bmm(grad[:, start:end].transpose(1, 2), means[:, start:end], out=grad_weight[:, relation])
-    return grad_means, grad_weight
-
-
-def _relation_blocks(batch: PackedBatch) -> tuple[tuple[int, int, int], ...]:
-    """(relation, first pair, end) of every relation with pairs in the batch."""
+def _relation_blocks(batch: PackedBatch) -> list[int]:
+    """(relation, first pair, end) of every relation with pairs in the batch, flattened."""
     offsets = batch.relation_offsets
-    return tuple((r, offsets[r], offsets[r + 1]) for r in range(len(offsets) - 1) if offsets[r + 1] > offsets[r])
+    return [v for r in range(len(offsets) - 1) if offsets[r + 1] > offsets[r] for v in (r, offsets[r], offsets[r + 1])]
 
 
-_relu_backward = torch.ops.aten.threshold_backward  # grad · [out > 0], one kernel, given ReLU's output
+_NO_WEIGHTS = torch.empty(0)  # a map without weights (all ones), as the C++ side reads it
+
+
+def _map_arguments(batch: PackedBatch) -> tuple[list[torch.Tensor], list[int]]:
+    """The batch's sparse maps as the C++ pass takes them: for source_mean, edge_mean, pair_to_target and
+    graph_broadcast, the matrix then its transpose, each (offsets, indices, weights); and their column counts."""
+    tensors: list[torch.Tensor] = []
+    columns: list[int] = []
+    for sparse_map in (batch.source_mean, batch.edge_mean, batch.pair_to_target, batch.graph_broadcast):
+        for index in (sparse_map.matrix, sparse_map.transpose):
+            tensors += (index.offsets, index.indices, _NO_WEIGHTS if index.weights is None else index.weights)
+            columns.append(index.shape[1])
+    return tensors, columns
 
 
 class _PackedTrunk(torch.autograd.Function):
-    """GraphTrunk's packed pass with its backward written out (the arithmetic of the module docs).
+    """GraphTrunk's packed pass with its backward written out, in C++ (`csrc/packed_trunk.cpp`, the arithmetic
+    of the module docs).
 
-    Why by hand: the update is bound by per-op cost, and autograd records and replays ~120 ops per pass, each
+    Why by hand: the update is bound by per-op cost. Autograd would record and replay ~120 ops per pass, each
     with a node, saved tensors and an accumulation; written out, the backward skips what is not needed (the
-    edge and ω branches when only the input gradient is, the input gradient when only the weights' are), fuses
-    bias and sum into in-place products, and the forward runs without recording. Measured, one twin-critic
-    forward + backward on 128 reference graphs: 7.6 → 6.5 ms; the actor step through the frozen critic 7.0 →
-    6.2 ms. tests/test_packed.py checks it with gradcheck (both layouts, input and weight gradients) and
-    against autograd through the dense pass.
+    edge and ω branches when only the input gradient is, the input gradient when only the weights' are) and
+    fuses bias and sum into in-place products. In C++ the ~100 ops per pass go to ATen without the interpreter
+    and the sparse maps are one loop each (no embedding-bag set-up, no block-diagonal copies per head, no
+    concatenation). tests/test_packed.py checks it with gradcheck (both layouts, input and weight gradients)
+    and against autograd through the dense pass.
 
-    forward(batch, blocks, node_input [V, in], *parameters in TRUNK_PARAMETERS order, each [H, ...] or
-    headless) -> [H, V] (or [V] headless).
+    forward(batch, node_input [V, in], *parameters in TRUNK_PARAMETERS order, each [H, ...] or headless) ->
+    [H, V] (or [V] headless).
     """
 
     @staticmethod
-    def forward(ctx: Any, batch: PackedBatch, blocks: tuple[tuple[int, int, int], ...], node_input: torch.Tensor,
-                *parameters: torch.Tensor) -> torch.Tensor:
+    def forward(ctx: Any, batch: PackedBatch, node_input: torch.Tensor, *parameters: torch.Tensor) -> torch.Tensor:
         headless = parameters[0].dim() == 2  # the actor: a head axis of 1, so that one code path serves both
         params = [p.unsqueeze(0) for p in parameters] if headless else list(parameters)
-        (node_w, node_b, edge_w, edge_b, omega_w, omega_b, conv1_self, conv1_rel, conv1_b,
-         conv2_root, conv2_rel, conv2_b, head_w, head_b, decoder_w, decoder_b) = params
-        hidden = node_w.shape[1]
-        nodes = _affine(node_input, node_w, node_b).relu_()  # [H, V, hidden]
-        edges = _affine(batch.edge_feat, edge_w, edge_b).relu_()  # [H, E, edge_hidden]
-        omega_code = _affine(batch.omega_pair, omega_w, omega_b).relu_()  # [H, G, hidden]
-        messages1 = torch.cat([batch.source_mean.product(nodes), batch.edge_mean.product(edges)], dim=-1)
-        # h = ReLU(Σ_r W_r mean_r + W_self x + b): the sum onto targets first, then the self term added in place.
-        h1 = batch.pair_to_target.product(_relation_product(messages1, conv1_rel, blocks))
-        h1.baddbmm_(nodes, conv1_self.transpose(1, 2)).add_(conv1_b.unsqueeze(1)).relu_()
-        messages2 = batch.source_mean.product(h1)
-        h2 = batch.pair_to_target.product(_relation_product(messages2, conv2_rel, blocks))
-        h2.baddbmm_(h1, conv2_root.transpose(1, 2)).add_(conv2_b.unsqueeze(1)).relu_()
-        # The ω half of the FF layer once per graph, broadcast to its nodes (as head_on_vehicles does).
-        omega_part = torch.baddbmm(head_b.unsqueeze(1), omega_code, head_w[..., hidden:].transpose(1, 2))
-        z = batch.graph_broadcast.product(omega_part)
-        z.baddbmm_(h2, head_w[..., :hidden].transpose(1, 2)).relu_()
-        out = torch.baddbmm(decoder_b.unsqueeze(1), z, decoder_w.transpose(1, 2)).squeeze(-1)  # [H, V]
-        ctx.batch, ctx.blocks, ctx.headless = batch, blocks, headless
-        ctx.save_for_backward(node_input, nodes, edges, omega_code, messages1, h1, messages2, h2, z, *params)
+        maps, columns = _map_arguments(batch)
+        blocks = _relation_blocks(batch)
+        out, *saved = native.packed_trunk().trunk_forward(maps, columns, blocks, node_input, batch.edge_feat,
+                                                          batch.omega_pair, params)
+        ctx.arguments = (maps, columns, blocks, batch.edge_feat, batch.omega_pair)
+        ctx.headless = headless
+        ctx.save_for_backward(node_input, *params, *saved)
         return out.squeeze(0) if headless else out
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        (node_input, nodes, edges, omega_code, messages1, h1, messages2, h2, z, node_w, node_b, edge_w, edge_b,
-         omega_w, omega_b, conv1_self, conv1_rel, conv1_b, conv2_root, conv2_rel, conv2_b, head_w, head_b,
-         decoder_w, decoder_b) = ctx.saved_tensors
-        batch, blocks = ctx.batch, ctx.blocks
-        need_input = ctx.needs_input_grad[2]
-        need_weights = any(ctx.needs_input_grad[3:])
-        heads, hidden = node_w.shape[0], node_w.shape[1]
-        grad_out = grad.reshape(heads, -1, 1)  # [H, V, 1]
-        grad_z = _relu_backward(grad_out * decoder_w, z, 0)  # [H, V, hidden]
-        grad_h2 = _relu_backward(torch.bmm(grad_z, head_w[..., :hidden]), h2, 0)
-        grad_pairs2 = batch.pair_to_target.product(grad_h2, transpose=True)
-        grad_messages2, grad_conv2_rel = _relation_product_backward(grad_pairs2, messages2, conv2_rel, blocks,
-                                                                    need_weights)
-        grad_h1 = batch.source_mean.product(grad_messages2, transpose=True)
-        grad_h1 = _relu_backward(grad_h1.baddbmm_(grad_h2, conv2_root), h1, 0)
-        grad_pairs1 = batch.pair_to_target.product(grad_h1, transpose=True)
-        grad_messages1, grad_conv1_rel = _relation_product_backward(grad_pairs1, messages1, conv1_rel, blocks,
-                                                                    need_weights)
-        grad_nodes = batch.source_mean.product(grad_messages1[..., :hidden], transpose=True)
-        grad_nodes = _relu_backward(grad_nodes.baddbmm_(grad_h1, conv1_self), nodes, 0)
-
-        grad_input = None
-        if need_input:
-            grad_input = torch.bmm(grad_nodes, node_w)  # [H, V, in]
-            if node_input.dim() == 2:  # one input shared by the heads
-                grad_input = grad_input.sum(0)
-        grad_params: list[torch.Tensor | None] = [None] * len(TRUNK_PARAMETERS)
-        if need_weights:
-            grad_omega_part = batch.graph_broadcast.product(grad_z, transpose=True)  # [H, G, hidden]
-            grad_omega = _relu_backward(torch.bmm(grad_omega_part, head_w[..., hidden:]), omega_code, 0)
-            grad_edges = _relu_backward(batch.edge_mean.product(grad_messages1[..., hidden:], transpose=True),
-                                        edges, 0)
-
-            def weight_grad(grad_rows: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-                """Σ over rows of grad ⊗ input, [H, out, in]; an input shared by the heads broadcasts."""
-                if rows.dim() == 2:
-                    rows = rows.expand(heads, *rows.shape)
-                return torch.bmm(grad_rows.transpose(1, 2), rows)
-
-            grad_params = [
-                weight_grad(grad_nodes, node_input), grad_nodes.sum(1),
-                weight_grad(grad_edges, batch.edge_feat), grad_edges.sum(1),
-                weight_grad(grad_omega, batch.omega_pair), grad_omega.sum(1),
-                weight_grad(grad_h1, nodes), grad_conv1_rel, grad_h1.sum(1),
-                weight_grad(grad_h2, h1), grad_conv2_rel, grad_h2.sum(1),
-                torch.cat([weight_grad(grad_z, h2), weight_grad(grad_omega_part, omega_code)], dim=-1),
-                grad_omega_part.sum(1),
-                weight_grad(grad_out, z), grad_out.sum(1),
-            ]
-            if ctx.headless:
-                grad_params = [g.squeeze(0) for g in grad_params]
-        return (None, None, grad_input, *grad_params)
+        node_input, *rest = ctx.saved_tensors
+        params, saved = rest[: len(TRUNK_PARAMETERS)], rest[len(TRUNK_PARAMETERS):]
+        maps, columns, blocks, edge_feat, omega_pair = ctx.arguments
+        need_input = ctx.needs_input_grad[1]
+        need_weights = any(ctx.needs_input_grad[2:])
+        grad_input, *grad_params = native.packed_trunk().trunk_backward(
+            grad.contiguous(), maps, columns, blocks, node_input, edge_feat, omega_pair, params, saved,
+            need_input, need_weights)
+        if not need_weights:
+            grad_params = [None] * len(TRUNK_PARAMETERS)
+        elif ctx.headless:
+            grad_params = [g.squeeze(0) for g in grad_params]
+        return (None, grad_input if need_input else None, *grad_params)
 
 
 def trunk_packed(params: Mapping[str, torch.Tensor], batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
@@ -315,7 +242,7 @@ def trunk_packed(params: Mapping[str, torch.Tensor], batch: PackedBatch, node_in
     heads) -> [V], or [H, V] with H heads. The same arithmetic as the dense pass, with the adjacency matmuls
     replaced by the batch's sparse maps; differentiable (`_PackedTrunk`).
     """
-    return _PackedTrunk.apply(batch, _relation_blocks(batch), node_input, *(params[name] for name in TRUNK_PARAMETERS))
+    return _PackedTrunk.apply(batch, node_input, *(params[name] for name in TRUNK_PARAMETERS))
 
 
 class Actor(GraphTrunk):

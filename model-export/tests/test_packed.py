@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from conftest import run_actor
-from model_export import contract
+from model_export import contract, native
 from model_export.graphs import EDGE_DTYPE, CompactGraph, CsrIndex, PackedBatch, SparseMap, pack
 from model_export.networks import TRUNK_PARAMETERS, Actor, GraphTrunk, TwinCritic, trunk_packed
 from model_export.scenes import Scene, load_scenes, random_scene
@@ -156,6 +156,38 @@ def test_sparse_maps_match_their_transposes(rng: np.random.Generator) -> None:
         stacked = sparse_map.apply(x)
         for h in range(3):
             torch.testing.assert_close(stacked[h], sparse_map.apply(x[h]), rtol=0, atol=1e-6, msg=name)
+
+
+def test_native_sparse_product_is_the_matrix_product_and_refuses_malformed_maps(rng: np.random.Generator) -> None:
+    """The C++ loop the packed trunk applies the maps with (csrc/packed_trunk.cpp) equals the dense product on
+    every map of a batch, per head, through strided rows; a malformed map is refused with a message, never read
+    out of bounds."""
+    module = native.packed_trunk()
+    batch = pack(random_graphs(rng, 10))
+    for name in ("source_mean", "edge_mean", "pair_to_target", "graph_mean", "graph_broadcast"):
+        for index in (getattr(batch, name).matrix, getattr(batch, name).transpose):
+            weights = torch.empty(0) if index.weights is None else index.weights
+            # Rows of stride 7 (a column slice), as the trunk reads the node half of its messages.
+            wide = torch.from_numpy(rng.normal(size=(2, index.shape[1], 7)).astype(np.float32))
+            product = module.csr_product(index.offsets, index.indices, weights, index.shape[1], wide[..., :5])
+            for h in range(2):
+                torch.testing.assert_close(product[h], index.to_dense() @ wide[h, :, :5], rtol=1e-6, atol=1e-6,
+                                           msg=name)
+    index = batch.source_mean.matrix
+    x = torch.zeros(1, index.shape[1], 3)
+    ones = torch.ones(index.indices.shape[0])
+    bad_column = index.indices.clone()
+    bad_column[0] = index.shape[1]
+    cases = [
+        (index.offsets, bad_column, ones, index.shape[1], x, "outside"),
+        (index.offsets.flip(0), index.indices, ones, index.shape[1], x, "offsets"),
+        (index.offsets, index.indices, ones[:-1], index.shape[1], x, "weights"),
+        (index.offsets.int(), index.indices, ones, index.shape[1], x, "int64"),
+        (index.offsets, index.indices, ones, index.shape[1], torch.zeros(1, index.shape[1] + 1, 3), "columns"),
+    ]
+    for offsets, indices, weights, columns, values, message in cases:
+        with pytest.raises(RuntimeError, match=message):
+            module.csr_product(offsets, indices, weights, columns, values)
 
 
 def test_padding_never_changes_real_vehicles(actor: Actor, rng: np.random.Generator) -> None:
