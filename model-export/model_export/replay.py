@@ -23,7 +23,6 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 import numpy as np
 import torch
@@ -93,6 +92,9 @@ class ReplayBuffer:
         self._rewards = np.zeros((capacity, 3), np.float64)
         self._omegas = np.zeros(capacity, np.float64)
         self._terminals = np.zeros(capacity, np.bool_)
+        # Vehicles in each slot's s', so that a minibatch's count (the smoothing noise's size, drawn before the
+        # learners gather) is one vector sum instead of a Python loop over 256 graphs (~0.6 ms per update).
+        self._next_vehicles = np.zeros(capacity, np.int64)
         self._position = 0  # next slot to write
         self._size = 0
         self.added = 0  # transitions ever added (a checkpoint cross-check)
@@ -128,6 +130,7 @@ class ReplayBuffer:
         self._rewards[i] = reward
         self._omegas[i] = omega
         self._terminals[i] = terminal
+        self._next_vehicles[i] = next_state.num_nodes
         self._position = (i + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
         self.added += 1
@@ -170,8 +173,7 @@ class ReplayBuffer:
         """Vehicles in the next states of the given slots, all together (the node rows `gather` would give s')."""
         indices = np.asarray(indices, np.int64)
         self._check_slots(indices)
-        # Slots below the size are filled (`_check_slots`), so none of these is None.
-        return sum(cast(CompactGraph, self._next_states[i]).num_nodes for i in indices.tolist())
+        return int(self._next_vehicles[indices].sum())
 
     def _check_slots(self, indices: np.ndarray) -> None:
         """Raise IndexError naming a slot that holds no transition (slots [0, size) are filled, FIFO)."""
@@ -283,6 +285,7 @@ class ReplayBuffer:
             buffer._rewards[:n] = data["rewards"]
             buffer._omegas[:n] = data["omegas"]
             buffer._terminals[:n] = data["terminals"]
+            buffer._next_vehicles[:n] = node_counts[data["next_rows"]]
             buffer._size = n
             buffer._position = int(data["position"])
             buffer.added = int(data["added"])

@@ -176,9 +176,16 @@ def test_replay_is_fifo() -> None:
     assert buffer._states[1] is buffer._next_states[0]
 
 
-def test_next_state_vehicles_counts_what_gather_gives(buffer: ReplayBuffer) -> None:
+def test_next_state_vehicles_counts_what_gather_gives(buffer: ReplayBuffer, tmp_path: Path) -> None:
+    """The count kept per slot is what gathering gives, after a wrap-around and after a save and load too."""
     slots = np.array([3, 3, 0, 63, 17])
     assert buffer.next_state_vehicles(slots) == buffer.gather(slots).next_states.nodes.shape[0]
+    wrapped = ReplayBuffer(capacity=20)
+    fill(wrapped, np.random.default_rng(3), 47)
+    wrapped.save(tmp_path / "wrapped.npz")
+    for replay in (wrapped, ReplayBuffer.load(tmp_path / "wrapped.npz")):
+        every = np.arange(20)
+        assert replay.next_state_vehicles(every) == replay.gather(every).next_states.nodes.shape[0]
     assert buffer.next_state_vehicles(np.array([], np.int64)) == 0
     with pytest.raises(IndexError, match="slot 64 holds no transition"):
         buffer.next_state_vehicles(np.array([1, 64]))
