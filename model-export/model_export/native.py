@@ -25,11 +25,16 @@ class NativeBuildError(RuntimeError):
 @functools.cache
 def packed_trunk() -> ModuleType:
     """The compiled module (`trunk_forward`, `trunk_backward`, `csr_product`)."""
-    import ninja  # type: ignore[import-untyped]
     from torch.utils import cpp_extension
 
+    try:
+        import ninja  # type: ignore[import-untyped]
+    except ImportError as error:
+        raise NativeBuildError(f"building {SOURCE} needs the pinned ninja package (scripts/setup.sh installs it): "
+                               f"{error}") from error
     # torch's builder runs `ninja` from PATH; the pinned one sits in the venv, which may not be on PATH.
-    os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+    if ninja.BIN_DIR not in os.environ.get("PATH", "").split(os.pathsep):
+        os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
     try:
         return cpp_extension.load(name=MODULE_NAME, sources=[str(SOURCE)], extra_cflags=["-O3"], verbose=False)
     except (RuntimeError, OSError, ImportError) as error:

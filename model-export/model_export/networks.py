@@ -15,7 +15,8 @@ the parameters and the arithmetic unchanged:
 
 The packed pass (`trunk_packed`, training; the twin critic runs both heads in it at once) works on a
 `PackedBatch`: the means exist only for the non-empty (target, relation) pairs, so its cost follows the real
-edges, never V·R or N_MAX².
+edges, never V·R or N_MAX². Its forward and backward run in C++ (`csrc/packed_trunk.cpp`, built on first use by
+`native.py`), the same ops as the dense pass's, checked against it and by gradcheck (tests/test_packed.py).
 """
 
 from __future__ import annotations

@@ -67,7 +67,7 @@ from model_export.env import IntersectionEnv, scalarise, to_graph
 from model_export.learners import ParallelLearners, Prefetched
 from model_export.networks import Actor
 from model_export.replay import ReplayBuffer, Transitions
-from model_export.scenes import random_scene
+from model_export.scenes import Scene, random_scene
 from model_export.serve_client import SUMO_COUPLINGS
 from model_export.td3 import TD3, TD3Config
 
@@ -77,9 +77,15 @@ Not `sim-harness eval`'s default (1), so that the final evaluation of a chosen m
 EVAL_ATTEMPTS = 3
 """Runs of `sim-harness eval` per evaluation before training stops on a failure."""
 EVAL_PARITY_TOLERANCE = 1e-4
-"""torch vs onnxruntime, m/s², for the ONNX files of in-training evaluations. Looser than the shipped export's
-1e-5: as training grows the activations, float32 summation order alone reaches ~1.4e-5 on random scenes (it
-stopped a run at step 95k), and an evaluation is judged by the RSU runtime's own outputs anyway."""
+"""torch vs onnxruntime, m/s², for the ONNX files of in-training evaluations: the floor of `parity_tolerance`.
+Looser than the shipped export's 1e-5: as training grows the activations, float32 summation order alone reached
+~1.4e-5 on random scenes (it stopped a run at step 95k), and an evaluation is judged by the RSU runtime's own
+outputs anyway."""
+EVAL_PARITY_ROUNDING_FACTOR = 8.0
+"""How many times torch's own float32 rounding error (against float64) onnxruntime may differ from torch by:
+both round in their own summation order, each about as far from the exact result. A fixed tolerance does not
+follow the weights' growth: seed 6 reached 1.38e-4 (output 3.49 m/s²) at step ~195k and stopped; an export bug
+(a wrong weight, a missing bias) is orders of magnitude above either."""
 CHECKPOINT_VERSION = 2
 """2: the optimizers' state is one flat buffer per network (td3.FlatAdam); 1 was torch.optim.Adam's."""
 TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
@@ -194,9 +200,24 @@ def export_actor(actor: Actor, path: Path, source: str, seed: int) -> bytes:
     model_bytes = model.SerializeToString()
     scene_rng = np.random.default_rng(seed)
     scenes = [random_scene(scene_rng, f"random-{i}") for i in range(export.RANDOM_PARITY_SCENES)]
-    export.compare_backends(actor, model_bytes, scenes, tolerance=EVAL_PARITY_TOLERANCE)
+    export.compare_backends(actor, model_bytes, scenes, tolerance=parity_tolerance(actor, scenes))
     export.atomic_write_bytes(path, model_bytes)
     return model_bytes
+
+
+def parity_tolerance(actor: Actor, scenes: Sequence[Scene]) -> float:
+    """The torch-vs-onnxruntime tolerance for an in-training export: `EVAL_PARITY_ROUNDING_FACTOR` times the
+    largest difference between the actor in float32 and in float64 on the scenes, at least
+    `EVAL_PARITY_TOLERANCE`."""
+    exact = copy.deepcopy(actor).double()
+    worst = 0.0
+    with torch.no_grad():
+        for scene in scenes:
+            feeds = scene.inputs()
+            single = actor(*(torch.from_numpy(feeds[name]) for name in contract.INPUT_NAMES)).double()
+            double = exact(*(torch.from_numpy(feeds[name]).double() for name in contract.INPUT_NAMES))
+            worst = max(worst, float((single - double).abs().max()))
+    return max(EVAL_PARITY_TOLERANCE, EVAL_PARITY_ROUNDING_FACTOR * worst)
 
 
 def evaluate(agent: TD3, step: int, args: argparse.Namespace, harness: Path) -> EvalResult:

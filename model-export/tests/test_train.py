@@ -173,3 +173,34 @@ def test_a_failed_evaluation_is_retried(tmp_path: Path) -> None:
     assert len(state.training_rows) >= 1
     log = (tmp_path / "run" / "evals" / "step0000000" / "eval.log").read_text()
     assert "failed (simulated)" in log
+
+
+def test_in_training_parity_tolerance_follows_rounding_and_still_catches_a_wrong_export(tmp_path: Path) -> None:
+    """The tolerance of an in-training export is the floor for a seeded actor (its float32 rounding is far below
+    it); a grown actor's export passes with its own tolerance, and with that tolerance an export whose decoder
+    bias is off by 0.01 is still refused."""
+    import copy
+
+    import onnx
+    from onnx import numpy_helper
+
+    from model_export.networks import Actor
+
+    torch.manual_seed(3)
+    actor = Actor()
+    scenes = [random_scene(np.random.default_rng(4), f"r{i}") for i in range(4)]
+    assert train.parity_tolerance(actor, scenes) == train.EVAL_PARITY_TOLERANCE
+    grown = copy.deepcopy(actor)
+    with torch.no_grad():  # larger activations, as training grows them; the decoder keeps tanh off saturation
+        for name, parameter in grown.named_parameters():
+            parameter.mul_(0.05 if name.startswith("decoder") else 2.0)
+    tolerance = train.parity_tolerance(grown, scenes)
+    assert tolerance >= train.EVAL_PARITY_TOLERANCE
+    model_bytes = train.export_actor(grown, tmp_path / "grown.onnx", "test", seed=4)
+    model = onnx.load_from_string(model_bytes)
+    for initializer in model.graph.initializer:
+        if initializer.name == "decoder.bias":
+            initializer.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(initializer) + np.float32(0.01),
+                                                         initializer.name))
+    with pytest.raises(export.ExportError, match="differ by"):
+        export.compare_backends(grown, model.SerializeToString(), scenes, tolerance=tolerance)
