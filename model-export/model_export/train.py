@@ -38,7 +38,9 @@ scenario: 4.9 GFLOP, where two learners gain 1.9×); details and the benchmark i
 -m model_export.bench_networks`). `training.csv` splits each interval's wall time into acting, `env.step` and
 learning (`act_s`, `env_s`, `learn_s`): learning is ~88 % of a step. `--env-sumo libsumo` trains the same run
 bit-identically, ~3 % faster. Later code (flat optimizers, the packed trunk's own backward, replay mirrors in the
-learners) cut learning per step by ~16 % in 5k-step windows; a whole run with it (seed 4) took 1.36 h.
+learners) cut learning per step by ~16 % in 5k-step windows; a whole run with it (seed 4) took 1.36 h. The packed
+trunk in C++ (`csrc/packed_trunk.cpp`) then cut learning per step by 45 % against the code before it in the same
+hour (24.7 → 13.7 ms; the VM ran ~1.6× slower that day than on seed 4's); model-export/README.md has the figures.
 """
 
 from __future__ import annotations
