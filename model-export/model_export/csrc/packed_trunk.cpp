@@ -51,6 +51,10 @@ void csr_rows(const Csr& m, const at::Tensor& x, at::Tensor& y) {
 // The loops index memory by these arrays, so a malformed map is refused here rather than read out of bounds
 // (O(rows + nnz), small against the products).
 void check_csr(const Csr& m, size_t which) {
+  TORCH_CHECK(m.offsets.scalar_type() == at::kLong && m.indices.scalar_type() == at::kLong &&
+                  m.offsets.is_contiguous() && m.indices.is_contiguous() && m.offsets.dim() == 1 &&
+                  m.offsets.size(0) >= 1 && m.weights.is_contiguous(),
+              "sparse map ", which, ": offsets and indices must be contiguous int64 vectors");
   const int64_t rows = m.rows(), nnz = m.indices.numel();
   const int64_t* offsets = m.offsets.data_ptr<int64_t>();
   const int64_t* indices = m.indices.data_ptr<int64_t>();
@@ -129,14 +133,8 @@ Maps unpack_maps(const std::vector<at::Tensor>& tensors, const std::vector<int64
               tensors.size(), " tensors and ", columns.size(), " column counts");
   Maps maps;
   for (size_t i = 0; i < 8; ++i) {
-    const at::Tensor& offsets = tensors[3 * i];
-    const at::Tensor& indices = tensors[3 * i + 1];
-    TORCH_CHECK(offsets.scalar_type() == at::kLong && indices.scalar_type() == at::kLong &&
-                    offsets.is_contiguous() && indices.is_contiguous() && offsets.dim() == 1 &&
-                    offsets.size(0) >= 1 && tensors[3 * i + 2].is_contiguous(),
-                "sparse map ", i, ": offsets and indices must be contiguous int64 vectors");
-    check_csr(Csr{offsets, indices, tensors[3 * i + 2], columns[i]}, i);
-    maps.all.push_back(Csr{offsets, indices, tensors[3 * i + 2], columns[i]});
+    maps.all.push_back(Csr{tensors[3 * i], tensors[3 * i + 1], tensors[3 * i + 2], columns[i]});
+    check_csr(maps.all.back(), i);
   }
   return maps;
 }
@@ -257,10 +255,6 @@ std::vector<at::Tensor> trunk_backward(const at::Tensor& grad, const std::vector
 // y = M x (tests: the loop against a dense product).
 at::Tensor csr_product(const at::Tensor& offsets, const at::Tensor& indices, const at::Tensor& weights,
                        int64_t cols, const at::Tensor& x) {
-  TORCH_CHECK(offsets.scalar_type() == at::kLong && indices.scalar_type() == at::kLong && offsets.dim() == 1 &&
-                  offsets.size(0) >= 1 && offsets.is_contiguous() && indices.is_contiguous() &&
-                  weights.is_contiguous(),
-              "csr_product: offsets and indices must be contiguous int64 vectors");
   const Csr m{offsets, indices, weights, cols};
   check_csr(m, 0);
   return csr(m, x);
