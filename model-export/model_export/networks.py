@@ -22,7 +22,8 @@ edges, never V·R or N_MAX². Its forward and backward run in C++ (`csrc/packed_
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -176,21 +177,56 @@ def _relation_blocks(batch: PackedBatch) -> list[int]:
 _NO_WEIGHTS = torch.empty(0)  # a map without weights (all ones), as the C++ side reads it
 
 
-def _map_arguments(batch: PackedBatch) -> tuple[list[torch.Tensor], list[int]]:
-    """The batch's sparse maps as the C++ pass takes them: for source_mean, edge_mean, pair_to_target and
-    graph_broadcast, the matrix then its transpose, each (offsets, indices, weights); and their column counts."""
-    tensors: list[torch.Tensor] = []
-    columns: list[int] = []
-    for sparse_map in (batch.source_mean, batch.edge_mean, batch.pair_to_target, batch.graph_broadcast):
-        for index in (sparse_map.matrix, sparse_map.transpose):
-            tensors += (index.offsets, index.indices, _NO_WEIGHTS if index.weights is None else index.weights)
-            columns.append(index.shape[1])
-    return tensors, columns
+@dataclass(frozen=True)
+class TrunkInputs:
+    """A packed batch as the C++ pass takes it, built once per batch and shared by every pass over it (a TD3
+    update runs 4–6 passes on the same s or s').
+
+    `maps`: for source_mean, edge_mean, pair_to_target and graph_broadcast, the matrix then its transpose, each
+    (offsets, indices, weights); `columns` their column counts; `blocks` `_relation_blocks`.
+    """
+
+    maps: list[torch.Tensor]
+    columns: list[int]
+    blocks: list[int]
+    edge_feat: torch.Tensor
+    omega_pair: torch.Tensor
+
+    @classmethod
+    def of(cls, batch: PackedBatch) -> TrunkInputs:
+        maps: list[torch.Tensor] = []
+        columns: list[int] = []
+        for sparse_map in (batch.source_mean, batch.edge_mean, batch.pair_to_target, batch.graph_broadcast):
+            for index in (sparse_map.matrix, sparse_map.transpose):
+                maps += (index.offsets, index.indices, _NO_WEIGHTS if index.weights is None else index.weights)
+                columns.append(index.shape[1])
+        return cls(maps, columns, _relation_blocks(batch), batch.edge_feat, batch.omega_pair)
+
+
+def trunk_forward(params: Sequence[torch.Tensor], inputs: TrunkInputs,
+                  node_input: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The packed pass without autograd: params in TRUNK_PARAMETERS order, each [H, ...] -> (out [H, V], the
+    activations `trunk_backward` needs)."""
+    out, *saved = native.packed_trunk().trunk_forward(inputs.maps, inputs.columns, inputs.blocks, node_input,
+                                                      inputs.edge_feat, inputs.omega_pair, list(params))
+    return out, saved
+
+
+def trunk_backward(grad: torch.Tensor, params: Sequence[torch.Tensor], inputs: TrunkInputs,
+                   node_input: torch.Tensor, saved: list[torch.Tensor], need_input: bool,
+                   need_weights: bool) -> tuple[torch.Tensor | None, list[torch.Tensor]]:
+    """The gradients of Σ grad ⊙ out through `trunk_forward`: (d node_input if `need_input`, the parameters'
+    gradients [H, ...] in TRUNK_PARAMETERS order if `need_weights`, else [])."""
+    grad_input, *grad_params = native.packed_trunk().trunk_backward(
+        grad.contiguous(), inputs.maps, inputs.columns, inputs.blocks, node_input, inputs.edge_feat,
+        inputs.omega_pair, list(params), saved, need_input, need_weights)
+    return (grad_input if need_input else None), (grad_params if need_weights else [])
 
 
 class _PackedTrunk(torch.autograd.Function):
     """GraphTrunk's packed pass with its backward written out, in C++ (`csrc/packed_trunk.cpp`, the arithmetic
-    of the module docs).
+    of the module docs), as an autograd function (the TD3 update calls `trunk_forward` / `trunk_backward`
+    directly and chains the gradients itself; this wrapper serves everything else and the gradient checks).
 
     Why by hand: the update is bound by per-op cost. Autograd would record and replay ~120 ops per pass, each
     with a node, saved tensors and an accumulation; written out, the backward skips what is not needed (the
@@ -208,11 +244,9 @@ class _PackedTrunk(torch.autograd.Function):
     def forward(ctx: Any, batch: PackedBatch, node_input: torch.Tensor, *parameters: torch.Tensor) -> torch.Tensor:
         headless = parameters[0].dim() == 2  # the actor: a head axis of 1, so that one code path serves both
         params = [p.unsqueeze(0) for p in parameters] if headless else list(parameters)
-        maps, columns = _map_arguments(batch)
-        blocks = _relation_blocks(batch)
-        out, *saved = native.packed_trunk().trunk_forward(maps, columns, blocks, node_input, batch.edge_feat,
-                                                          batch.omega_pair, params)
-        ctx.arguments = (maps, columns, blocks, batch.edge_feat, batch.omega_pair)
+        inputs = TrunkInputs.of(batch)
+        out, saved = trunk_forward(params, inputs, node_input)
+        ctx.inputs = inputs
         ctx.headless = headless
         ctx.save_for_backward(node_input, *params, *saved)
         return out.squeeze(0) if headless else out
@@ -221,17 +255,15 @@ class _PackedTrunk(torch.autograd.Function):
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         node_input, *rest = ctx.saved_tensors
         params, saved = rest[: len(TRUNK_PARAMETERS)], rest[len(TRUNK_PARAMETERS):]
-        maps, columns, blocks, edge_feat, omega_pair = ctx.arguments
         need_input = ctx.needs_input_grad[1]
         need_weights = any(ctx.needs_input_grad[2:])
-        grad_input, *grad_params = native.packed_trunk().trunk_backward(
-            grad.contiguous(), maps, columns, blocks, node_input, edge_feat, omega_pair, params, saved,
-            need_input, need_weights)
+        grad_input, grad_params = trunk_backward(grad, params, ctx.inputs, node_input, saved, need_input,
+                                                 need_weights)
         if not need_weights:
-            grad_params = [None] * len(TRUNK_PARAMETERS)
-        elif ctx.headless:
+            return (None, grad_input, *([None] * len(TRUNK_PARAMETERS)))
+        if ctx.headless:
             grad_params = [g.squeeze(0) for g in grad_params]
-        return (None, grad_input if need_input else None, *grad_params)
+        return (None, grad_input, *grad_params)
 
 
 def trunk_packed(params: Mapping[str, torch.Tensor], batch: PackedBatch, node_input: torch.Tensor) -> torch.Tensor:
@@ -380,13 +412,14 @@ class TwinCritic(nn.Module):
         """One head's parameters (views of the stacked ones) under GraphTrunk's names."""
         return {name: parameter[index] for name, parameter in self.parameters_by_name().items()}
 
-    def _node_input(self, batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
+    def node_input(self, batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
+        """A head's input [V, 5]: the node features and the node's action on their scale."""
         if tuple(actions.shape) != (batch.num_nodes,):
             raise ValueError(f"actions: expected shape [{batch.num_nodes}], got {list(actions.shape)}")
         return torch.cat([batch.nodes, (actions / self.a_scale).unsqueeze(-1)], dim=-1)  # [V, 5]
 
     def _q(self, params: Mapping[str, torch.Tensor], batch: PackedBatch, actions: torch.Tensor) -> torch.Tensor:
-        per_node = trunk_packed(params, batch, self._node_input(batch, actions))  # [.., V]
+        per_node = trunk_packed(params, batch, self.node_input(batch, actions))  # [.., V]
         return batch.graph_mean.apply(per_node.unsqueeze(-1)).squeeze(-1)  # [.., G]
 
     def forward(self, batch: PackedBatch, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

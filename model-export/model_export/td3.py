@@ -36,7 +36,7 @@ from torch import nn
 
 from model_export import contract
 from model_export.graphs import CompactGraph, PackedBatch, pack
-from model_export.networks import Actor, TwinCritic
+from model_export.networks import TRUNK_PARAMETERS, Actor, TrunkInputs, TwinCritic, trunk_backward, trunk_forward
 from model_export.replay import Batch
 
 
@@ -171,6 +171,36 @@ def graph_sizes(batch: PackedBatch) -> torch.Tensor:
     return torch.bincount(batch.graph_index, minlength=batch.num_graphs)
 
 
+def _trunk_parameters(module: Actor | TwinCritic) -> dict[str, torch.Tensor]:
+    """The module's parameters under GraphTrunk's names (the critic's stacked [2, ...])."""
+    return module.parameters_by_name() if isinstance(module, TwinCritic) else dict(module.named_parameters())
+
+
+def _in_trunk_order(module: Actor | TwinCritic) -> list[torch.Tensor]:
+    """The module's parameters in TRUNK_PARAMETERS order, the C++ passes' argument order."""
+    by_name = _trunk_parameters(module)
+    return [by_name[name] for name in TRUNK_PARAMETERS]
+
+
+def _flat_order(module: Actor | TwinCritic) -> list[int]:
+    """For each parameter in `module.parameters()` order (the flat buffers' layout), its TRUNK_PARAMETERS index."""
+    index = {id(tensor): TRUNK_PARAMETERS.index(name) for name, tensor in _trunk_parameters(module).items()}
+    order = [index[id(parameter)] for parameter in module.parameters()]
+    if sorted(order) != list(range(len(TRUNK_PARAMETERS))):
+        raise ValueError(f"{type(module).__name__}'s parameters are not GraphTrunk's {len(TRUNK_PARAMETERS)}")
+    return order
+
+
+def _graph_mean(batch: PackedBatch, per_node: torch.Tensor) -> torch.Tensor:
+    """Per head and graph, the mean of the node values: per_node [H, V] -> [G, H] (0 for a graph without nodes)."""
+    return batch.graph_mean.matrix.apply(per_node.t().contiguous())
+
+
+def _graph_mean_backward(batch: PackedBatch, grad: torch.Tensor) -> torch.Tensor:
+    """The gradient of `_graph_mean` for its output's gradient [G, H]: -> [H, V]."""
+    return batch.graph_mean.transpose.apply(grad.contiguous()).t()
+
+
 def soft_update(target: FlatParameters, source: FlatParameters, tau: float) -> None:
     """θ' ← τ·θ + (1 − τ)·θ'."""
     target.buffer.lerp_(source.buffer, tau)
@@ -197,6 +227,16 @@ class TD3:
         self.critic_target_parameters = FlatParameters(self.critic_target)
         self.critic_gradients = FlatGradients(self.critic)
         self.actor_gradients = FlatGradients(self.actor)
+        # The networks' parameters as the C++ passes take them ([heads, ...] in TRUNK_PARAMETERS order): detached
+        # views of the flat buffers, so they follow every optimizer step, Polyak average and state load.
+        self._actor_heads = [p.detach().unsqueeze(0) for p in _in_trunk_order(self.actor)]
+        self._actor_target_heads = [p.detach().unsqueeze(0) for p in _in_trunk_order(self.actor_target)]
+        self._critic_heads = [p.detach() for p in _in_trunk_order(self.critic)]
+        self._critic_first_head = [p[:1] for p in self._critic_heads]
+        self._critic_target_heads = [p.detach() for p in _in_trunk_order(self.critic_target)]
+        # Where each flat buffer position's gradient is in the trunk's order (the critic's ParameterDict sorts).
+        self._actor_flat_order = _flat_order(self.actor)
+        self._critic_flat_order = _flat_order(self.critic)
         self.actor_optimizer = FlatAdam(self.actor_parameters, self.actor_gradients, config.actor_lr)
         self.critic_optimizer = FlatAdam(self.critic_parameters, self.critic_gradients, config.critic_lr)
         # Target policy smoothing noise has its own generator so that it is part of the checkpoint.
@@ -207,8 +247,10 @@ class TD3:
         """π(s) per vehicle (slot order); with `rng`, plus N(0, σ²) exploration noise, clipped to the bounds."""
         if state.num_nodes == 0:
             return np.zeros(0, np.float32)
-        with torch.no_grad():
-            action = self.actor.forward_packed(pack([state])).numpy().astype(np.float64)
+        packed = pack([state])
+        with torch.no_grad():  # the C++ pass directly: the autograd wrapper cost 2× the pass on one graph
+            pre_tanh, _ = trunk_forward(self._actor_heads, TrunkInputs.of(packed), packed.nodes)
+            action = self._squash(pre_tanh[0]).numpy().astype(np.float64)
         if rng is not None:
             action = action + rng.normal(0.0, self.config.exploration_noise, size=action.shape)
         return np.clip(action, self.a_min, self.a_max).astype(np.float32)
@@ -220,20 +262,31 @@ class TD3:
     def td_target(self, batch: Batch, noise: torch.Tensor | None = None) -> torch.Tensor:
         """y [G] = r + γ·(1 − d)·min(Q1', Q2')(s', clip(π'(s') + clipped noise)); draws the smoothing noise
         unless given (a learner of several gets its share of one draw for the whole minibatch)."""
+        return self._td_target(batch, TrunkInputs.of(batch.next_states), noise)
+
+    def _td_target(self, batch: Batch, next_inputs: TrunkInputs, noise: torch.Tensor | None) -> torch.Tensor:
         cfg = self.config
+        next_states = batch.next_states
         with torch.no_grad():
-            next_policy = self.actor_target.forward_packed(batch.next_states)
+            next_pre, _ = trunk_forward(self._actor_target_heads, next_inputs, next_states.nodes)
+            next_policy = self._squash(next_pre[0])
             if noise is None:
                 noise = self.target_noise(next_policy.shape[0])
             if tuple(noise.shape) != tuple(next_policy.shape):
                 raise ValueError(f"noise: expected shape {list(next_policy.shape)}, got {list(noise.shape)}")
             next_actions = (next_policy + noise.clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(self.a_min, self.a_max)
-            next_q1, next_q2 = self.critic_target(batch.next_states, next_actions)
+            next_nodes, _ = trunk_forward(self._critic_target_heads, next_inputs,
+                                          self.critic.node_input(next_states, next_actions))
+            next_q = _graph_mean(next_states, next_nodes)  # [G, 2]
             # V(s') = 0 where s' has no vehicle (terminal-like): nothing is left to control until traffic
             # arrives again, and bootstrapping across that gap would need a multi-step return. The critic gives
             # 0 for an empty graph anyway; the mask makes the rule independent of that detail.
-            bootstrap = (1.0 - batch.terminals) * (graph_sizes(batch.next_states) > 0).float()
-            return batch.rewards + cfg.gamma * bootstrap * torch.min(next_q1, next_q2)
+            bootstrap = (1.0 - batch.terminals) * (graph_sizes(next_states) > 0).float()
+            return batch.rewards + cfg.gamma * bootstrap * next_q.amin(dim=1)
+
+    def _squash(self, pre_tanh: torch.Tensor) -> torch.Tensor:
+        """The actor's output layer: [a_min, a_max] from the decoder's value (Actor.forward_packed's last op)."""
+        return self.actor.action_mid + self.actor.action_half_range * torch.tanh(pre_tanh)
 
     def update(self, batch: Batch, *, minibatch_size: int | None = None, noise: torch.Tensor | None = None,
                reduce: Reduce | None = None) -> UpdateInfo:
@@ -243,13 +296,26 @@ class TD3:
         with the minibatch's size, their share of its smoothing noise and a `reduce` that sums over learners:
         losses are sums over the share divided by the minibatch size, so the summed gradients, the clipping and
         the optimizer steps are those of the whole minibatch, and every learner keeps the same parameters.
+
+        The gradients are chained here by hand around the C++ trunk passes (`networks.trunk_forward` /
+        `trunk_backward`) rather than by autograd: the graph outside the trunk is a handful of element-wise ops,
+        and autograd's engine, function objects and gradient accumulation cost more than they do (~1 ms of a
+        ~4 ms fixed cost per update). tests/test_td3.py checks these gradients against autograd's.
         """
         cfg = self.config
-        size = batch.states.num_graphs if minibatch_size is None else minibatch_size
-        target_q = self.td_target(batch, noise)
-        q1, q2 = self.critic(batch.states, batch.actions)
-        critic_loss = ((q1 - target_q).square().sum() + (q2 - target_q).square().sum()) / size
-        self._step(critic_loss, self.critic_gradients, reduce)
+        states = batch.states
+        size = states.num_graphs if minibatch_size is None else minibatch_size
+        inputs = TrunkInputs.of(states)
+        target_q = self._td_target(batch, TrunkInputs.of(batch.next_states), noise)
+
+        # Critic: L = Σ_heads Σ_graphs (Q_h − y)² / size; Q_h is the mean of the head's node values.
+        with torch.no_grad():
+            critic_input = self.critic.node_input(states, batch.actions)
+            per_node, saved = trunk_forward(self._critic_heads, inputs, critic_input)
+            error = _graph_mean(states, per_node) - target_q.unsqueeze(1)  # [G, 2]
+            grad_nodes = _graph_mean_backward(states, error * (2.0 / size))  # [2, V]
+            _, grads = trunk_backward(grad_nodes, self._critic_heads, inputs, critic_input, saved, False, True)
+            self._store(self.critic_gradients, grads, self._critic_flat_order, error.square().sum() / size, reduce)
         self.critic_gradients.clip_norm_(cfg.critic_grad_norm)
         self.critic_optimizer.step()
         critic_loss_value = self.critic_gradients.loss.item()
@@ -257,23 +323,37 @@ class TD3:
 
         actor_loss_value: float | None = None
         if self.critic_updates % cfg.policy_delay == 0:
-            # Only the actor's parameters get gradients here: freezing the critic saves its weight gradients.
-            self.critic.requires_grad_(False)
-            actor_loss = -self.critic.q1(batch.states, self.actor.forward_packed(batch.states)).sum() / size
-            self._step(actor_loss, self.actor_gradients, reduce)
+            # Actor: L = −Σ_graphs Q1(s, π(s)) / size, through the (just updated) critic's first head to the
+            # actions and on through tanh into the actor; the critic's own weight gradients are not needed.
+            with torch.no_grad():
+                pre_tanh, actor_saved = trunk_forward(self._actor_heads, inputs, states.nodes)
+                squashed = torch.tanh(pre_tanh[0])
+                actions = self.actor.action_mid + self.actor.action_half_range * squashed
+                q1_input = self.critic.node_input(states, actions)
+                q1_nodes, q1_saved = trunk_forward(self._critic_first_head, inputs, q1_input)
+                actor_loss = -_graph_mean(states, q1_nodes).sum() / size
+                grad_q1 = _graph_mean_backward(states, torch.full((states.num_graphs, 1), -1.0 / size))
+                grad_input, _ = trunk_backward(grad_q1, self._critic_first_head, inputs, q1_input, q1_saved,
+                                               True, False)
+                assert grad_input is not None
+                grad_pre = grad_input[:, -1] * (self.actor.action_half_range / self.critic.a_scale)
+                grad_pre = grad_pre * (1.0 - squashed.square())
+                _, grads = trunk_backward(grad_pre.unsqueeze(0), self._actor_heads, inputs, states.nodes,
+                                          actor_saved, False, True)
+                self._store(self.actor_gradients, grads, self._actor_flat_order, actor_loss, reduce)
             self.actor_optimizer.step()
-            self.critic.requires_grad_(True)
             soft_update(self.critic_target_parameters, self.critic_parameters, cfg.tau)
             soft_update(self.actor_target_parameters, self.actor_parameters, cfg.tau)
             actor_loss_value = self.actor_gradients.loss.item()
         return UpdateInfo(critic_loss_value, actor_loss_value)
 
     @staticmethod
-    def _step(loss: torch.Tensor, gradients: FlatGradients, reduce: Reduce | None) -> None:
-        """Gradients (and the loss value) of this learner's share, summed over learners."""
-        gradients.zero()
-        loss.backward()
-        gradients.loss.copy_(loss.detach())
+    def _store(gradients: FlatGradients, grads: list[torch.Tensor], order: list[int], loss: torch.Tensor,
+               reduce: Reduce | None) -> None:
+        """This learner's share of the gradients (trunk order, laid out by `order`) and the loss into the flat
+        buffer, summed over learners."""
+        torch.cat([grads[i].reshape(-1) for i in order], out=gradients.gradient)
+        gradients.loss.copy_(loss)
         if reduce is not None:
             reduce(gradients.buffer)
 

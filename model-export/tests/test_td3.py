@@ -112,6 +112,53 @@ def test_flat_adam_and_clipping_are_torchs(buffer: ReplayBuffer) -> None:
         agent.config.critic_grad_norm, rel=1e-5)
 
 
+def test_update_gradients_are_autograds_through_the_modules(buffer: ReplayBuffer) -> None:
+    """`TD3.update` chains its gradients by hand around the C++ trunk passes; they (and the losses) must be
+    what autograd gives through the modules' own differentiable passes, for the critic step and the actor step
+    (taken after the critic's), with a terminal and an empty next state in the batch."""
+    rng = np.random.default_rng(11)
+    omega = float(np.float32(0.3))
+    empty = CompactGraph(np.zeros((0, contract.NODE_FEATURES), np.float32), np.zeros(0, EDGE_DTYPE), omega)
+    buffer.add(random_graph(rng, omega, nodes=3), np.full(3, 1.5, np.float32), np.array([0.5, -0.2, 0.0]), omega, empty, False)
+    buffer.add(random_graph(rng, omega, nodes=2), np.full(2, -1.0, np.float32), np.array([0.1, -0.4, -10.0]), omega,
+               random_graph(rng, omega), True)
+    batch = buffer.batch(np.arange(len(buffer) - 20, len(buffer)))
+    agent = TD3(small_config(policy_delay=1), seed=4)
+    cfg, size = agent.config, batch.states.num_graphs
+    noise = torch.randn(batch.next_states.num_nodes, generator=torch.Generator().manual_seed(2)) * 2.0
+    checked: list[str] = []
+
+    def expected_critic() -> torch.Tensor:
+        with torch.no_grad():
+            next_actions = (agent.actor_target.forward_packed(batch.next_states)
+                            + noise.clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(agent.a_min, agent.a_max)
+            next_q = torch.min(*agent.critic_target(batch.next_states, next_actions))
+            sizes = torch.bincount(batch.next_states.graph_index, minlength=size)
+            target = batch.rewards + cfg.gamma * (1.0 - batch.terminals) * (sizes > 0).float() * next_q
+        q1, q2 = agent.critic(batch.states, batch.actions)
+        loss = ((q1 - target).square().sum() + (q2 - target).square().sum()) / size
+        grads = torch.autograd.grad(loss, list(agent.critic.parameters()))
+        return torch.cat([*(g.reshape(-1) for g in grads), loss.detach().reshape(1)])
+
+    def expected_actor() -> torch.Tensor:
+        loss = -agent.critic.q1(batch.states, agent.actor.forward_packed(batch.states)).sum() / size
+        grads = torch.autograd.grad(loss, list(agent.actor.parameters()))
+        return torch.cat([*(g.reshape(-1) for g in grads), loss.detach().reshape(1)])
+
+    def compare(buffer_: torch.Tensor) -> None:
+        # Called where a learner would sum over learners: before the step, so the modules are as the update saw.
+        is_critic = buffer_.data_ptr() == agent.critic_gradients.buffer.data_ptr()
+        with torch.enable_grad():  # the update calls `reduce` without grad mode: it needs none
+            expected = expected_critic() if is_critic else expected_actor()
+        assert float(expected[:-1].abs().max()) > 1e-3  # a gradient to compare, not zeros
+        torch.testing.assert_close(buffer_, expected, rtol=1e-4, atol=1e-6)
+        checked.append("critic" if is_critic else "actor")
+
+    for _ in range(3):
+        agent.update(batch, noise=noise, reduce=compare)
+    assert checked == ["critic", "actor"] * 3
+
+
 def test_rewards_are_scalarised_with_the_stored_omega() -> None:
     rng = np.random.default_rng(3)
     buffer = ReplayBuffer(capacity=100)
