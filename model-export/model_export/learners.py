@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import hashlib
 import tempfile
+import time
 import traceback
 from dataclasses import asdict, dataclass
 from multiprocessing.connection import Connection
@@ -75,12 +76,15 @@ class _SharedSum:
         self.links = links  # learner 0: one sync pipe per other learner; others: the pipe to learner 0
         self.describe = describe  # () -> str: why a peer is gone, for the error message
         self.count = 0
+        self.wait_s = 0.0  # time spent in the barriers, waiting for the other learners (a run's diagnostics)
 
     def __call__(self, flat: torch.Tensor) -> None:
         rows = self.rows[self.count % 2, :, : flat.numel()]
         self.count += 1
         rows[self.rank].copy_(flat)
+        arrived = time.perf_counter()
         self._barrier()
+        self.wait_s += time.perf_counter() - arrived
         torch.sum(rows, dim=0, out=flat)
 
     def _receive(self, link: Connection) -> None:
@@ -292,6 +296,12 @@ class ParallelLearners:
         self._pending = None
         return self.agent.update(prefetched.own.to_batch(), minibatch_size=prefetched.batch_size,
                                  noise=prefetched.noise, reduce=self._reduce)
+
+    @property
+    def wait_s(self) -> float:
+        """Seconds this process (learner 0) has waited at the gradient barriers for the others, in total: the
+        part of its updates that an uneven split (`lead_share`) or a slow peer costs."""
+        return self._reduce.wait_s
 
     def update(self, batch_size: int, rng: np.random.Generator) -> UpdateInfo:
         """One TD3 update on a minibatch drawn as `replay.sample(batch_size, rng)` would draw it."""

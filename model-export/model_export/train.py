@@ -91,7 +91,8 @@ follow the weights' growth: seed 6 reached 1.38e-4 (output 3.49 m/s²) at step ~
 CHECKPOINT_VERSION = 2
 """2: the optimizers' state is one flat buffer per network (td3.FlatAdam); 1 was torch.optim.Adam's."""
 TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
-                    "critic_loss", "actor_loss", "updates", "eval_wall_s", "best", "act_s", "env_s", "learn_s")
+                    "critic_loss", "actor_loss", "updates", "eval_wall_s", "best", "act_s", "env_s", "learn_s",
+                    "learn_wait_s")
 EPISODE_COLUMNS = ("episode", "start_step", "steps", "seed", "sumo_seed", "omega", "return", "r_eff", "r_env",
                    "r_saf", "collisions", "arrivals", "terminated")
 PROGRESS_EVERY_S = 30.0
@@ -288,6 +289,9 @@ class RunState:
     act_s: float = 0.0  # choosing the actions (the actor's forward pass, or the random start actions)
     env_s: float = 0.0  # env.step: the harness stepping SUMO and sending the next graph
     learn_s: float = 0.0  # storing the transition and the TD3 update (sampling, packing, every learner)
+    # Of learn_s, learner 0 waiting at the gradient barriers for the other learners (0 with one learner): what
+    # the split of the minibatch (`--lead-share`) leaves unbalanced.
+    learn_wait_s: float = 0.0
     training_rows: list[dict[str, Any]] = field(default_factory=list)
     episode_rows: list[dict[str, Any]] = field(default_factory=list)
 
@@ -410,9 +414,10 @@ def train(args: argparse.Namespace) -> RunState:
             "actor_loss": mean_or_nan(run.actor_loss_sum, run.actor_loss_count), "updates": agent.critic_updates,
             "eval_wall_s": round(result.wall_s, 3), "best": int(is_best),
             "act_s": round(run.act_s, 3), "env_s": round(run.env_s, 3), "learn_s": round(run.learn_s, 3),
+            "learn_wait_s": round(run.learn_wait_s, 3),
         })
         run.critic_loss_sum, run.critic_loss_count, run.actor_loss_sum, run.actor_loss_count = 0.0, 0, 0.0, 0
-        run.act_s, run.env_s, run.learn_s = 0.0, 0.0, 0.0
+        run.act_s, run.env_s, run.learn_s, run.learn_wait_s = 0.0, 0.0, 0.0, 0.0
         run.next_eval = (run.step // args.eval_every + 1) * args.eval_every
         print(f"[train] eval at step {run.step}: hypervolume {result.hypervolume:.4f}, front {result.front_size}, "
               f"collisions {result.collisions}{' (best)' if is_best else ''}, {result.wall_s:.1f} s",
@@ -447,7 +452,7 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
     a_min, a_max = agent.a_min, agent.a_max
     last_progress = time.perf_counter()
     steps_at_progress = run.step
-    phases = np.zeros(3)  # act, env, learn seconds since the last progress line
+    phases = np.zeros(4)  # act, env, learn (and of it waiting) seconds since the last progress line
     while run.step < args.steps:
         # ---- one episode: one ω, one scenario seed ----
         omega = float(np.float32(rng.uniform(0.0, 1.0)))  # as the harness will hold it (f32)
@@ -480,9 +485,15 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             if n > 0:  # with no vehicle there was no decision to learn from (the learners' mirrors too)
                 (learners or buffer).add(state, actions, reward, omega, next_state, terminated)
             run.step += 1
+            waited = 0.0
             if prefetched is not None:
-                update = (learners.complete(prefetched) if isinstance(prefetched, Prefetched)
-                          else agent.update(prefetched.to_batch()))
+                if isinstance(prefetched, Prefetched):
+                    assert learners is not None
+                    waited = learners.wait_s
+                    update = learners.complete(prefetched)
+                    waited = learners.wait_s - waited
+                else:
+                    update = agent.update(prefetched.to_batch())
                 run.critic_loss_sum += update.critic_loss
                 run.critic_loss_count += 1
                 if update.actor_loss is not None:
@@ -493,7 +504,8 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             run.act_s += acted - started
             run.env_s += stepped - acted
             run.learn_s += learning
-            phases += (acted - started, stepped - acted, learning)
+            run.learn_wait_s += waited
+            phases += (acted - started, stepped - acted, learning, waited)
             totals += reward
             episode_return += float(scalarise(reward, omega))
             collisions += int(info["collisions"])
@@ -505,12 +517,13 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             if now - last_progress >= PROGRESS_EVERY_S:
                 steps = run.step - steps_at_progress
                 rate = steps / (now - last_progress)
-                act_ms, env_ms, learn_ms = 1e3 * phases / max(steps, 1)
+                act_ms, env_ms, learn_ms, wait_ms = 1e3 * phases / max(steps, 1)
                 last = run.training_rows[-1] if run.training_rows else None
                 last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
                              f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
+                waiting = f" of which waiting for learners {wait_ms:.1f} ms" if learners is not None else ""
                 print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s (per step: act {act_ms:.1f} ms, "
-                      f"env {env_ms:.1f} ms, learn {learn_ms:.1f} ms), episodes {run.episodes}, "
+                      f"env {env_ms:.1f} ms, learn {learn_ms:.1f} ms{waiting}), episodes {run.episodes}, "
                       f"buffer {len(buffer)}; {last_text}", file=sys.stderr)
                 last_progress, steps_at_progress = now, run.step
                 phases[:] = 0.0

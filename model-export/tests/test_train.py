@@ -25,7 +25,7 @@ pytestmark = pytest.mark.skipif(not HARNESS.is_file(),
 COMMON = ["--scenario", "reference", "--seed", "3", "--harness", str(HARNESS), "--start-steps", "100",
           "--batch-size", "32", "--eval-every", "150", "--eval-omegas", "3", "--eval-episodes", "1",
           "--eval-jobs", "2", "--episode-duration", "10"]
-TIMING_COLUMNS = ("wall_s", "eval_wall_s", "act_s", "env_s", "learn_s")
+TIMING_COLUMNS = ("wall_s", "eval_wall_s", "act_s", "env_s", "learn_s", "learn_wait_s")
 
 
 def run(out: Path, steps: int, *extra: str) -> train.RunState:
@@ -76,6 +76,7 @@ def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, t
     for before, row in zip(rows, rows[1:]):
         assert all(float(row[p]) > 0.0 for p in phases)
         assert sum(float(row[p]) for p in phases) <= float(row["wall_s"]) - float(before["wall_s"])
+    assert all(float(row["learn_wait_s"]) == 0.0 for row in rows)  # one learner: nobody to wait for
 
     episodes = read_csv(straight / "episodes.csv")
     # An episode runs its 99 transitions unless a crash ends it, and then it is terminal.
@@ -137,6 +138,9 @@ def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> N
     for name, tensor in straight_actor.items():
         assert torch.equal(tensor, resumed_actor[name]), name
     assert read_csv(tmp_path / "resumed" / "episodes.csv") == read_csv(tmp_path / "straight" / "episodes.csv")
+    # Learner 0's waits at the gradient barriers are a part of its learning time.
+    rows = read_csv(tmp_path / "straight" / "training.csv")
+    assert all(0.0 <= float(r["learn_wait_s"]) <= float(r["learn_s"]) for r in rows)
 
 
 @pytest.mark.parametrize("extra", [["--lead-share", "0.4"], ["--learners", "2", "--lead-share", "1"]])
