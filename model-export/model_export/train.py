@@ -40,7 +40,10 @@ learning (`act_s`, `env_s`, `learn_s`): learning is ~88 % of a step. `--env-sumo
 bit-identically, ~3 % faster. Later code (flat optimizers, the packed trunk's own backward, replay mirrors in the
 learners) cut learning per step by ~16 % in 5k-step windows; a whole run with it (seed 4) took 1.36 h. The packed
 trunk in C++ (`csrc/packed_trunk.cpp`) then cut learning per step by 45 % against the code before it in the same
-hour (24.7 → 13.7 ms; the VM ran ~1.6× slower that day than on seed 4's); model-export/README.md has the figures.
+hour (24.7 → 13.7 ms; the VM ran ~1.6× slower that day than on seed 4's); the update's gradients chained by hand
+around it (no autograd) cut it by another ~35 % in the same hour, yet seed 7's whole run took 1.33 h on a slower VM
+(model-export/README.md has the figures). `learn_wait_s` is the part of `learn_s` that learner 0 waited for the
+others at the gradient barriers.
 """
 
 from __future__ import annotations
