@@ -370,7 +370,10 @@ class Actor(GraphTrunk):
 
     def forward_packed(self, batch: PackedBatch) -> torch.Tensor:
         """The training pass: acceleration per node [V] of a packed batch (no padding, so no mask)."""
-        pre_tanh = self.packed_output(batch, batch.nodes)
+        return self.squash(self.packed_output(batch, batch.nodes))
+
+    def squash(self, pre_tanh: torch.Tensor) -> torch.Tensor:
+        """The output layer of the packed pass: the decoder's value to [a_min, a_max]."""
         return self.action_mid + self.action_half_range * torch.tanh(pre_tanh)
 
     # The export traces `forward`, so it must stay the contract's dense pass.

@@ -250,7 +250,7 @@ class TD3:
         packed = pack([state])
         with torch.no_grad():  # the C++ pass directly: the autograd wrapper cost 2× the pass on one graph
             pre_tanh, _ = trunk_forward(self._actor_heads, TrunkInputs.of(packed), packed.nodes)
-            action = self._squash(pre_tanh[0]).numpy().astype(np.float64)
+            action = self.actor.squash(pre_tanh[0]).numpy().astype(np.float64)
         if rng is not None:
             action = action + rng.normal(0.0, self.config.exploration_noise, size=action.shape)
         return np.clip(action, self.a_min, self.a_max).astype(np.float32)
@@ -269,7 +269,7 @@ class TD3:
         next_states = batch.next_states
         with torch.no_grad():
             next_pre, _ = trunk_forward(self._actor_target_heads, next_inputs, next_states.nodes)
-            next_policy = self._squash(next_pre[0])
+            next_policy = self.actor.squash(next_pre[0])
             if noise is None:
                 noise = self.target_noise(next_policy.shape[0])
             if tuple(noise.shape) != tuple(next_policy.shape):
@@ -283,10 +283,6 @@ class TD3:
             # 0 for an empty graph anyway; the mask makes the rule independent of that detail.
             bootstrap = (1.0 - batch.terminals) * (graph_sizes(next_states) > 0).float()
             return batch.rewards + cfg.gamma * bootstrap * next_q.amin(dim=1)
-
-    def _squash(self, pre_tanh: torch.Tensor) -> torch.Tensor:
-        """The actor's output layer: [a_min, a_max] from the decoder's value (Actor.forward_packed's last op)."""
-        return self.actor.action_mid + self.actor.action_half_range * torch.tanh(pre_tanh)
 
     def update(self, batch: Batch, *, minibatch_size: int | None = None, noise: torch.Tensor | None = None,
                reduce: Reduce | None = None) -> UpdateInfo:
@@ -327,8 +323,7 @@ class TD3:
             # actions and on through tanh into the actor; the critic's own weight gradients are not needed.
             with torch.no_grad():
                 pre_tanh, actor_saved = trunk_forward(self._actor_heads, inputs, states.nodes)
-                squashed = torch.tanh(pre_tanh[0])
-                actions = self.actor.action_mid + self.actor.action_half_range * squashed
+                actions = self.actor.squash(pre_tanh[0])
                 q1_input = self.critic.node_input(states, actions)
                 q1_nodes, q1_saved = trunk_forward(self._critic_first_head, inputs, q1_input)
                 actor_loss = -_graph_mean(states, q1_nodes).sum() / size
@@ -337,7 +332,7 @@ class TD3:
                                                True, False)
                 assert grad_input is not None
                 grad_pre = grad_input[:, -1] * (self.actor.action_half_range / self.critic.a_scale)
-                grad_pre = grad_pre * (1.0 - squashed.square())
+                grad_pre = grad_pre * (1.0 - torch.tanh(pre_tanh[0]).square())  # d tanh(x) / dx
                 _, grads = trunk_backward(grad_pre.unsqueeze(0), self._actor_heads, inputs, states.nodes,
                                           actor_saved, False, True)
                 self._store(self.actor_gradients, grads, self._actor_flat_order, actor_loss, reduce)
