@@ -16,7 +16,8 @@ How, for `learners` processes (this one is learner 0 and owns the agent and the 
 - learner 0 draws the minibatch's slots and the target-policy smoothing noise exactly as a lone learner does
   (same generators, same order), sends each other learner its slots with its slice of the noise, and then
   gathers its own (the first) share; in a training run learner 0 also acts and steps the environment while the
-  others work, so it may take a smaller share (`lead_share`);
+  others work, so it may take a smaller share (`lead_share`), though the others also store every transition
+  into their mirrors and an equal split measured fastest on 2 cores (model-export/README.md);
 - every learner runs `TD3.update` on its share with the whole minibatch's size and a `reduce` that sums the flat
   gradient buffer (`td3.FlatGradients`) over the learners through shared memory: each writes its row, all meet
   at a barrier (pipes), each sums the rows with the same operation, so every learner gets the same bits, takes

@@ -30,20 +30,14 @@ Outputs in `--out`: `training.csv` (one row per evaluation), `episodes.csv`, `be
 `checkpoint/`, `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written
 atomically.
 
-Cost (reference scenario, release harness, 2-core AVX2 VM of 2026-12-18, `--learners 2 --lead-share 0.4
---eval-sumo libsumo --env-sumo libsumo`): a whole 300 000-step run took 1.47 h, 52 steps/s once updates start
-(evaluations of ~2 s included; the VM's speed drifts, on 2026-12-17 it gave ~25 steps/s). The update is bound by
-eager torch's per-op cost (~6–8 ms fixed per update) and 0.76 GFLOP of matrix products per update (paper
-scenario: 4.9 GFLOP, where two learners gain 1.9×); details and the benchmark in model-export/README.md (`python
--m model_export.bench_networks`). `training.csv` splits each interval's wall time into acting, `env.step` and
-learning (`act_s`, `env_s`, `learn_s`): learning is ~88 % of a step. `--env-sumo libsumo` trains the same run
-bit-identically, ~3 % faster. Later code (flat optimizers, the packed trunk's own backward, replay mirrors in the
-learners) cut learning per step by ~16 % in 5k-step windows; a whole run with it (seed 4) took 1.36 h. The packed
-trunk in C++ (`csrc/packed_trunk.cpp`) then cut learning per step by 45 % against the code before it in the same
-hour (24.7 → 13.7 ms; the VM ran ~1.6× slower that day than on seed 4's); the update's gradients chained by hand
-around it (no autograd) cut it by another ~35 % in the same hour, yet seed 7's whole run took 1.33 h on a slower VM
-(model-export/README.md has the figures). `learn_wait_s` is the part of `learn_s` that learner 0 waited for the
-others at the gradient barriers.
+Cost (reference scenario, release harness with libsumo, 2-core AVX2 VM, 2026-12-18, `--learners 2 --eval-sumo
+libsumo --env-sumo libsumo`, the minibatch split equally): a whole 300 000-step run took 0.92 h (seed 8), 11.1 ms
+per step once updates start: learning 9.9 ms, acting 0.61 ms, `env.step` 0.63 ms (the C++ trunk passes are ~57 % of
+the first learner's time). The VM's speed drifts: the same update code took 1.33 h on a slow day (seed 7).
+`training.csv` splits each interval's wall time into acting, `env.step` and learning (`act_s`, `env_s`, `learn_s`);
+`learn_wait_s` is the part of `learn_s` that learner 0 waited for the others at the gradient barriers (what an
+uneven split costs). `--env-sumo libsumo` trains the same run bit-identically, ~3 % faster. The figures' history and
+the benchmarks are in model-export/README.md (`python -m model_export.bench_networks`).
 """
 
 from __future__ import annotations
@@ -143,7 +137,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--lead-share", type=float, default=None,
                         help="with --learners: the fraction of each minibatch the first learner (this process, "
                              "which also acts, steps the environment and hands out the shares) takes; default "
-                             "an equal split")
+                             "an equal split, which measured fastest on 2 cores (the other learner stores "
+                             "every transition into its replay mirror)")
     parser.add_argument("--shield", choices=("on", "off"), default="off",
                         help="safety shield while training (off: the policy learns from its own collisions)")
     args = parser.parse_args(argv)

@@ -128,7 +128,7 @@ def test_resumed_run_equals_an_uninterrupted_one(straight: Path, tmp_path: Path)
 def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> None:
     """With --learners 2 every update is shared by a second process; the run stays reproducible and resumable
     (the learners restart as copies of the checkpoint's agent)."""
-    two = ("--learners", "2", "--lead-share", "0.4")  # unequal shares, as a lone run on 2 cores uses
+    two = ("--learners", "2", "--lead-share", "0.4")  # unequal shares: the split's other path
     uninterrupted = run(tmp_path / "straight", 300, *two)
     run(tmp_path / "resumed", 150, *two)
     resumed = run(tmp_path / "resumed", 300, *two, "--resume")
