@@ -5,8 +5,12 @@
 //! * **FCFS reservations** ([`FcfsPolicy`], [`run_fcfs_baseline`]): a first-come-first-served reservation
 //!   scheme at conflict-point level after Dresner & Stone, run as a [`Policy`] through the RSU in the closed loop
 //!   (so the RSU's shield, when on, remains the final check).
+//! * **Shield alone** ([`FullThrottlePolicy`], [`run_shield_full_throttle_baseline`], `shield_full_throttle`):
+//!   the RSU's closed loop with the shield on and a policy that always proposes full acceleration, so every
+//!   decision is the shield's. A learned policy has to beat it to show that it adds anything to the shield.
 //!
-//! Every baseline is summarised the same way ([`BaselineResult::from_tripinfos`]) from SUMO's tripinfo output.
+//! Every baseline is summarised the same way ([`BaselineResult::from_tripinfos`]) from SUMO's tripinfo output,
+//! with the vehicles the scenario planned ([`BaselineResult::planned`]) and the run's settings beside it.
 //!
 //! # The FCFS scheme
 //!
@@ -38,14 +42,14 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use rsu_runtime::graph::{Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
+use rsu_runtime::graph::{E_MAX, Graph, N_MAX, RelationKind, VEHICLE_LENGTH_M, Vehicle};
 use rsu_runtime::map::{ConflictKind, IntersectionMap, MAX_PATHS};
 use rsu_runtime::model::Policy;
 use serde::Serialize;
 
 use crate::closed_loop::{self, Coupling, LoopConfig};
 use crate::metrics::TripMetrics;
-use crate::scenario::{self, JunctionControl, Powertrain, ScenarioSpec, TripInfo};
+use crate::scenario::{self, Demand, JunctionControl, PlannedVehicle, PoissonForm, Powertrain, ScenarioSpec, TripInfo};
 
 /// Decision period, s (the policy's clock advances this much per call).
 pub const DT_S: f64 = 0.1;
@@ -65,6 +69,10 @@ pub const B_COMFORT_MPS2: f64 = 2.5;
 pub const HEADWAY_S: f64 = 1.0;
 /// Output bounds `(a_min, a_max)`, m/s² (the scenario's vehicle type: accel 2.6, decel 4.5).
 pub const BOUNDS: (f32, f32) = (-4.5, 2.6);
+/// The tensor contract's action bounds `(A_MIN, A_MAX)`, m/s² (`onnx/README.md`: the exported actor's
+/// `rsu.a_min` / `rsu.a_max`, −5 and 5; `serve`'s default `--a-min` / `--a-max`). The RSU's shield clamps into
+/// its policy's bounds, so a baseline with these bounds is shielded exactly as the learned actor is.
+pub const CONTRACT_BOUNDS: (f32, f32) = (-5.0, 5.0);
 /// IDM desired time headway, s.
 const IDM_T_S: f64 = 1.2;
 /// IDM standstill gap, m.
@@ -403,12 +411,60 @@ impl FcfsPolicy<'_> {
     }
 }
 
+/// The "shield alone" policy of the `shield_full_throttle` baseline: it proposes the top of its bounds
+/// ([`CONTRACT_BOUNDS`] by default, the learned actor's `A_MAX`) for every vehicle, every step, and 0 in padding
+/// slots, so that whatever the vehicles are advised is the RSU's safety shield's doing (its substitutes,
+/// deferrals and local-planning fallbacks).
+///
+/// It exists because the shield alone already avoids collisions and keeps traffic moving: a learned policy
+/// run through the same shield is only worth its inference if it beats this baseline, not merely if it beats
+/// the SUMO junctions or FCFS. Its bounds are the actor's, so the shield clamps and substitutes in the same
+/// range as it does for the actor.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FullThrottlePolicy {
+    bounds: (f32, f32),
+}
+
+impl FullThrottlePolicy {
+    /// A policy that proposes `bounds.1` with output bounds `bounds` (`a_min < a_max`, both finite).
+    pub fn new(bounds: (f32, f32)) -> Self {
+        Self { bounds }
+    }
+}
+
+impl Default for FullThrottlePolicy {
+    /// Within the contract's bounds: always proposes its `A_MAX`.
+    fn default() -> Self {
+        Self::new(CONTRACT_BOUNDS)
+    }
+}
+
+impl<const N: usize, const E: usize> Policy<N, E> for FullThrottlePolicy {
+    type Error = core::convert::Infallible;
+
+    fn bounds(&self) -> (f32, f32) {
+        self.bounds
+    }
+
+    fn infer(&mut self, graph: &Graph<N, E>, out: &mut [f32; N]) -> Result<(), Self::Error> {
+        *out = [0.0; N];
+        for a in out.iter_mut().take(graph.nodes().len()) {
+            *a = self.bounds.1;
+        }
+        Ok(())
+    }
+}
+
 /// One baseline's summary (the JSON rows of `baselines.json`).
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct BaselineResult {
     /// Baseline name (`priority`, `allway_stop`, `traffic_light_actuated`, `fcfs`, …).
     pub name: String,
-    /// Completed trips (collided or unfinished vehicles excluded).
+    /// Vehicles the scenario planned to depart within the duration (the offered demand; `None` where the
+    /// demand is drawn by SUMO, and in files written before it was recorded).
+    #[serde(default)]
+    pub planned: Option<usize>,
+    /// Completed trips (collided or unfinished vehicles excluded): the served demand.
     pub trips: usize,
     /// Mean travel time from the planned departure, s.
     pub mean_travel_time_s: Option<f64>,
@@ -424,6 +480,16 @@ pub struct BaselineResult {
     pub fairness_gap_s: Option<f64>,
     /// Collision events.
     pub collisions: usize,
+    /// Total Poisson demand the baseline ran at, veh/h (`None` in files written before it was recorded: those
+    /// ran the paper's 1200).
+    #[serde(default)]
+    pub demand_veh_h: Option<f64>,
+    /// Simulated seconds (`None` in files written before it was recorded).
+    #[serde(default)]
+    pub duration_s: Option<f64>,
+    /// Experiment seed (`None` in files written before it was recorded).
+    #[serde(default)]
+    pub seed: Option<u64>,
 }
 
 impl BaselineResult {
@@ -455,7 +521,27 @@ impl BaselineResult {
             mean_speed_mps,
             fairness_gap_s: per_trip.fairness_gap_s,
             collisions,
+            planned: None,
+            demand_veh_h: None,
+            duration_s: None,
+            seed: None,
         }
+    }
+
+    /// The same summary with the run's settings and offered demand recorded: `spec`'s demand and duration,
+    /// `seed`, and `planned` vehicles (empty for a demand drawn by SUMO: unknown).
+    pub fn with_run(mut self, spec: &ScenarioSpec, seed: u64, planned: &[PlannedVehicle]) -> Self {
+        let drawn_by_sumo = matches!(spec.demand, Demand::Poisson(p) if p.form == PoissonForm::SumoFlows);
+        self.planned = (!drawn_by_sumo).then_some(planned.len());
+        self.demand_veh_h = spec.demand_veh_h();
+        self.duration_s = Some(spec.duration_s());
+        self.seed = Some(seed);
+        self
+    }
+
+    /// Served over offered demand: completed trips over planned vehicles (`None` when unknown or none planned).
+    pub fn served(&self) -> Option<f64> {
+        self.planned.filter(|&p| p > 0).map(|p| self.trips as f64 / p as f64)
     }
 }
 
@@ -486,7 +572,7 @@ pub fn run_sumo_baseline(
     }
     let infos = scenario::read_tripinfos(&files.tripinfo)?;
     let collisions = scenario::read_collisions(&files.collisions)?.len();
-    Ok(BaselineResult::from_tripinfos(control.name(), &infos, collisions))
+    Ok(BaselineResult::from_tripinfos(control.name(), &infos, collisions).with_run(&spec, seed, &files.vehicles))
 }
 
 /// Runs the FCFS reservation baseline on `spec` through the RSU in the closed loop (shield on or off) in
@@ -500,6 +586,29 @@ pub fn run_fcfs_baseline(
     let map_file = spec.scenario.map(&spec.scenarios_dir);
     let bytes = std::fs::read(&map_file).map_err(|e| format!("{}: {e}", map_file.display()))?;
     let map = IntersectionMap::from_postcard(&bytes).map_err(|e| format!("{}: {e:?}", map_file.display()))?;
+    let name = if shield { "fcfs" } else { "fcfs_no_shield" };
+    run_rsu_baseline(name, spec, seed, shield, work_dir, FcfsPolicy::new(&map))
+}
+
+/// Runs the `shield_full_throttle` baseline ([`FullThrottlePolicy`] within [`CONTRACT_BOUNDS`], shield on) on
+/// `spec` through the RSU in the closed loop in `work_dir`.
+pub fn run_shield_full_throttle_baseline(
+    spec: &ScenarioSpec,
+    seed: u64,
+    work_dir: &Path,
+) -> Result<BaselineResult, String> {
+    run_rsu_baseline("shield_full_throttle", spec, seed, true, work_dir, FullThrottlePolicy::default())
+}
+
+/// Runs `policy` on `spec` through the RSU in the closed loop and summarises the run as baseline `name`.
+fn run_rsu_baseline<P: Policy<N_MAX, E_MAX>>(
+    name: &str,
+    spec: &ScenarioSpec,
+    seed: u64,
+    shield: bool,
+    work_dir: &Path,
+    policy: P,
+) -> Result<BaselineResult, String> {
     let config = LoopConfig {
         spec: spec.clone(),
         seed,
@@ -509,8 +618,9 @@ pub fn run_fcfs_baseline(
         gui: false,
         coupling: Coupling::Traci,
     };
-    let result = closed_loop::run(&config, FcfsPolicy::new(&map))?;
+    let result = closed_loop::run(&config, policy)?;
     let infos = scenario::read_tripinfos(&result.tripinfo)?;
-    let name = if shield { "fcfs" } else { "fcfs_no_shield" };
-    Ok(BaselineResult::from_tripinfos(name, &infos, result.collisions))
+    // The loop ran the route file `scenario::write` made from exactly this plan.
+    let planned = scenario::plan(spec, seed)?;
+    Ok(BaselineResult::from_tripinfos(name, &infos, result.collisions).with_run(spec, seed, &planned))
 }

@@ -129,9 +129,7 @@ impl EvalConfig {
     /// The scenario spec.
     pub fn spec(&self) -> ScenarioSpec {
         match self.scenario {
-            EvalScenario::Paper => ScenarioSpec::paper()
-                .with_duration_s(self.duration_s)
-                .with_poisson(|p| p.vehicles_per_hour = self.demand_veh_h),
+            EvalScenario::Paper => ScenarioSpec::paper_with(self.duration_s, self.demand_veh_h),
             EvalScenario::Reference => ScenarioSpec::reference(),
         }
     }

@@ -107,7 +107,12 @@ struct SimArgs {
     #[arg(long, default_value_t = 300.0)]
     duration: f64,
     /// Total demand of the paper scenario, veh/h (Poisson, split equally over the 12 movements).
-    #[arg(long, value_name = "VEH_PER_H", default_value_t = sim_harness::scenario::PAPER_VEHICLES_PER_HOUR)]
+    #[arg(
+        long,
+        value_name = "VEH_PER_H",
+        default_value_t = sim_harness::scenario::PAPER_VEHICLES_PER_HOUR,
+        allow_negative_numbers = true
+    )]
     demand: f64,
     /// Experiment seed.
     #[arg(long, default_value_t = 1)]
@@ -135,16 +140,30 @@ impl SimArgs {
 
     /// Checks `--duration` and `--demand` (each must be a positive number).
     fn validate(&self) -> Result<(), String> {
-        if !(self.duration.is_finite() && self.duration > 0.0) {
-            return Err(format!("--duration must be a positive number of seconds, got {}", self.duration));
-        }
-        if !(self.demand.is_finite() && self.demand > 0.0) {
-            return Err(format!("--demand must be a positive number of vehicles per hour, got {}", self.demand));
-        }
+        check_duration(self.duration)?;
+        check_demand(self.demand)?;
         if self.scenario == ScenarioName::Reference && self.demand != sim_harness::scenario::PAPER_VEHICLES_PER_HOUR {
             return Err("--demand applies to the paper scenario (the reference runs 4-vehicle episodes)".into());
         }
         Ok(())
+    }
+}
+
+/// Checks a `--duration`: a positive number of seconds.
+fn check_duration(duration: f64) -> Result<(), String> {
+    if duration.is_finite() && duration > 0.0 {
+        Ok(())
+    } else {
+        Err(format!("--duration must be a positive number of seconds, got {duration}"))
+    }
+}
+
+/// Checks a `--demand`: a positive number of vehicles per hour.
+fn check_demand(demand: f64) -> Result<(), String> {
+    if demand.is_finite() && demand > 0.0 {
+        Ok(())
+    } else {
+        Err(format!("--demand must be a positive number of vehicles per hour, got {demand}"))
     }
 }
 
@@ -347,8 +366,10 @@ enum Command {
         #[arg(long)]
         min_speed: f64,
     },
-    /// Run the baselines (SUMO priority, all-way stop, actuated traffic light; FCFS reservations through the
-    /// RSU with the shield on), print a table and write DIR/baselines.json.
+    /// Run the baselines (SUMO priority, all-way stop, actuated traffic light; through the RSU with the shield
+    /// on: FCFS reservations, and `shield_full_throttle`, the shield alone over a policy that always proposes
+    /// full acceleration), print a table and write DIR/baselines.json (one row per baseline, each with the
+    /// demand, duration and seed it ran at and the vehicles planned beside the trips completed).
     Baselines {
         /// `paper` only (continuous demand).
         #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
@@ -356,6 +377,15 @@ enum Command {
         /// Simulated seconds.
         #[arg(long, default_value_t = 600.0)]
         duration: f64,
+        /// Total demand of the paper scenario, veh/h (Poisson, split equally over the 12 movements), as for
+        /// `run` and `eval`.
+        #[arg(
+            long,
+            value_name = "VEH_PER_H",
+            default_value_t = sim_harness::scenario::PAPER_VEHICLES_PER_HOUR,
+            allow_negative_numbers = true
+        )]
+        demand: f64,
         /// Experiment seed.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -447,9 +477,7 @@ fn run(cli: Cli) -> Result<(), String> {
             }
             sim.validate()?;
             let spec = match sim.scenario {
-                ScenarioName::Paper => ScenarioSpec::paper()
-                    .with_duration_s(sim.duration)
-                    .with_poisson(|p| p.vehicles_per_hour = sim.demand),
+                ScenarioName::Paper => ScenarioSpec::paper_with(sim.duration, sim.demand),
                 ScenarioName::Reference => ScenarioSpec::reference(),
             };
             let config = LoopConfig {
@@ -535,6 +563,20 @@ fn run(cli: Cli) -> Result<(), String> {
             sim.validate()?;
             let jobs = if sim.gui { 1 } else { jobs.unwrap_or(2) };
             let baselines = read_baselines(baselines.as_deref())?;
+            // Rows without a recorded demand ran the paper's.
+            let paper = sim_harness::scenario::PAPER_VEHICLES_PER_HOUR;
+            let elsewhere: Vec<String> = baselines
+                .iter()
+                .filter(|b| b.demand_veh_h.unwrap_or(paper) != sim.demand)
+                .map(|b| format!("{} at {} veh/h", b.name, b.demand_veh_h.unwrap_or(paper)))
+                .collect();
+            if sim.scenario == ScenarioName::Paper && !elsewhere.is_empty() {
+                eprintln!(
+                    "[eval] warning: the plotted baselines ran at another demand than this evaluation's {} veh/h: {}",
+                    sim.demand,
+                    elsewhere.join(", ")
+                );
+            }
             let config = EvalConfig {
                 scenario: match sim.scenario {
                     ScenarioName::Paper => EvalScenario::Paper,
@@ -643,8 +685,8 @@ fn run(cli: Cli) -> Result<(), String> {
                 netconvert.display()
             );
         }
-        Command::Baselines { scenario, duration, seed, fcfs_no_shield, out } => {
-            run_baselines(scenario, duration, seed, fcfs_no_shield, &out)?;
+        Command::Baselines { scenario, duration, demand, seed, fcfs_no_shield, out } => {
+            run_baselines(scenario, duration, demand, seed, fcfs_no_shield, &out)?;
         }
         Command::PlotTraining { logs, grid, out } => {
             let plots = sim_harness::training::plot_training(&logs, grid, &out)?;
@@ -710,6 +752,7 @@ fn serve_output(coupling: Coupling) -> Result<Box<dyn std::io::Write>, String> {
 fn run_baselines(
     scenario: ScenarioName,
     duration: f64,
+    demand: f64,
     seed: u64,
     fcfs_no_shield: bool,
     out: &std::path::Path,
@@ -719,28 +762,41 @@ fn run_baselines(
     if scenario != ScenarioName::Paper {
         return Err("baselines need the paper's continuous demand (--scenario paper)".into());
     }
-    if !(duration.is_finite() && duration > 0.0) {
-        return Err(format!("--duration must be a positive number of seconds, got {duration}"));
-    }
-    let spec = ScenarioSpec::paper().with_duration_s(duration);
+    check_duration(duration)?;
+    check_demand(demand)?;
+    let spec = ScenarioSpec::paper_with(duration, demand);
     let mut rows: Vec<BaselineResult> = Vec::new();
     for control in [JunctionControl::Priority, JunctionControl::AllwayStop, JunctionControl::TrafficLightActuated] {
         rows.push(baselines::run_sumo_baseline(control, &spec, seed, &out.join(control.name()))?);
     }
     rows.push(baselines::run_fcfs_baseline(&spec, seed, true, &out.join("fcfs"))?);
+    rows.push(baselines::run_shield_full_throttle_baseline(&spec, seed, &out.join("shield_full_throttle"))?);
     if fcfs_no_shield {
         rows.push(baselines::run_fcfs_baseline(&spec, seed, false, &out.join("fcfs_no_shield"))?);
     }
     let f = |v: Option<f64>| v.map_or_else(|| "n/a".to_string(), |v| format!("{v:.2}"));
+    println!("paper scenario, {demand} veh/h, {duration} s, seed {seed}");
     println!(
-        "{:<24} {:>6} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
-        "baseline", "trips", "mean TT", "p95 TT", "CO2/petrol", "petrol g/s", "v m/s", "Δ_F s", "collisions"
+        "{:<24} {:>7} {:>6} {:>7} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
+        "baseline",
+        "planned",
+        "trips",
+        "served",
+        "mean TT",
+        "p95 TT",
+        "CO2/petrol",
+        "petrol g/s",
+        "v m/s",
+        "Δ_F s",
+        "collisions"
     );
     for r in &rows {
         println!(
-            "{:<24} {:>6} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
+            "{:<24} {:>7} {:>6} {:>7} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
             r.name,
+            r.planned.map_or_else(|| "n/a".to_string(), |p| p.to_string()),
             r.trips,
+            r.served().map_or_else(|| "n/a".to_string(), |s| format!("{:.1}%", 100.0 * s)),
             f(r.mean_travel_time_s),
             f(r.p95_travel_time_s),
             f(r.co2_per_petrol_trip_g),

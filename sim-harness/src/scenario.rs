@@ -361,6 +361,21 @@ impl ScenarioSpec {
         }
     }
 
+    /// The paper scenario over `duration_s` with a total Poisson demand of `demand_veh_h` (split equally over
+    /// the 12 movements, before [`PoissonDemand::scale`]): what `run`, `eval` and `baselines` run for
+    /// `--duration` and `--demand`.
+    pub fn paper_with(duration_s: f64, demand_veh_h: f64) -> Self {
+        Self::paper().with_duration_s(duration_s).with_poisson(|p| p.vehicles_per_hour = demand_veh_h)
+    }
+
+    /// Total Poisson demand after scaling, veh/h (`None` for an episode demand).
+    pub fn demand_veh_h(&self) -> Option<f64> {
+        match &self.demand {
+            Demand::Poisson(p) => Some(p.vehicles_per_hour * p.scale),
+            Demand::Episode(_) => None,
+        }
+    }
+
     /// The reference code's episode: 4 vehicles at rest, random turns, 2 electric, HBEFA3 petrol class,
     /// 1000 steps, on the reference network (50 m arms, 30 m/s).
     pub fn reference() -> Self {

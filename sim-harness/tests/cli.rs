@@ -44,6 +44,12 @@ fn out_of_range_arguments_are_refused() {
         (vec!["run", "--demand", "NaN"], "--demand must be a positive number"),
         (vec!["eval", "--demand=-600"], "--demand must be a positive number"),
         (vec!["eval", "--scenario", "reference", "--demand", "2400"], "--demand applies to the paper scenario"),
+        (vec!["baselines", "--demand", "-5"], "--demand must be a positive number"),
+        (vec!["baselines", "--demand=-5"], "--demand must be a positive number"),
+        (vec!["baselines", "--demand", "0"], "--demand must be a positive number"),
+        (vec!["baselines", "--demand", "nan"], "--demand must be a positive number"),
+        (vec!["baselines", "--demand", "inf"], "--demand must be a positive number"),
+        (vec!["baselines", "--duration", "0"], "--duration must be"),
         (vec!["nonsense"], "nonsense"),
     ] {
         let (code, text) = harness(&args);
