@@ -2,10 +2,12 @@
 
     python -m model_export.export [--seed 0] [--out onnx/pareto.onnx] [--golden-scenes onnx/golden/scenes.json]
                                   [--golden-out onnx/golden/outputs.json] [--checkpoint PATH]
+                                  [--source TEXT] [--meta KEY=VALUE ...]
 
 Steps, each of which fails loudly (non-zero exit, one clear line) rather than writing a doubtful artefact:
 
-1. build the actor: from a checkpoint's state_dict, or a seeded init;
+1. build the actor: from a checkpoint's state_dict (a torch file, or an exported ONNX file, whose initializers
+   carry the state_dict's names and values), or a seeded init;
 2. trace it with the TorchScript exporter (`dynamo=False`): that exporter names every initializer after its
    state_dict key, which the contract's parameter names rely on; the dynamo exporter may rename or lift them;
 3. check the graph: input/output names and shapes, every contract initializer present with its shape and the
@@ -35,6 +37,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
+from google.protobuf.message import DecodeError
 from onnx import numpy_helper
 
 from model_export import contract
@@ -67,10 +70,47 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--golden-scenes", type=Path, default=Path("onnx/golden/scenes.json"))
     parser.add_argument("--golden-out", type=Path, default=Path("onnx/golden/outputs.json"))
     parser.add_argument("--checkpoint", type=Path, default=None,
-                        help="a torch file holding the actor's state_dict (default: seeded init)")
+                        help="a torch file holding the actor's state_dict, or an ONNX file this exporter wrote "
+                             "(its weights; e.g. a training run's evals/step<N>/actor.onnx) (default: seeded init)")
+    parser.add_argument("--source", default=None,
+                        help="the rsu.source metadata value (default: the checkpoint's path, or seeded-init)")
+    parser.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
+                        help="extra metadata, e.g. rsu.train.step=245000 (repeatable; the rsu.* keys the loaders "
+                             "read are set by the exporter and cannot be given here)")
     parser.add_argument("--a-min", type=float, default=contract.A_MIN, help="lower action bound, m/s²")
     parser.add_argument("--a-max", type=float, default=contract.A_MAX, help="upper action bound, m/s²")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    extra: dict[str, str] = {}
+    for item in args.meta:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--meta {item!r}: expected KEY=VALUE")
+        if key in RESERVED_METADATA:
+            parser.error(f"--meta {key}: set by the exporter itself")
+        extra[key] = value
+    args.meta = extra
+    return args
+
+
+RESERVED_METADATA = (contract.META_CONTRACT_VERSION, contract.META_N_MAX, contract.META_RELATIONS, contract.META_A_MIN,
+                     contract.META_A_MAX, contract.META_SEED, contract.META_SOURCE)
+
+
+def load_state_dict(checkpoint: Path) -> dict[str, torch.Tensor]:
+    """The actor's state_dict from a torch file, or from the initializers of an ONNX file this exporter wrote."""
+    if checkpoint.suffix == ".onnx":
+        try:
+            model = onnx.load(str(checkpoint))
+        except (OSError, ValueError, DecodeError) as error:
+            raise ExportError(f"cannot load checkpoint {checkpoint}: {error}") from None
+        return {init.name: torch.from_numpy(numpy_helper.to_array(init).copy()) for init in model.graph.initializer}
+    try:
+        state_dict = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, ValueError, EOFError) as error:
+        raise ExportError(f"cannot load checkpoint {checkpoint}: {error}") from None
+    if not isinstance(state_dict, dict):
+        raise ExportError(f"checkpoint {checkpoint}: expected a state_dict, got {type(state_dict).__name__}")
+    return state_dict
 
 
 def build_actor(seed: int, checkpoint: Path | None, a_min: float, a_max: float) -> tuple[Actor, str]:
@@ -79,12 +119,7 @@ def build_actor(seed: int, checkpoint: Path | None, a_min: float, a_max: float) 
     actor = Actor(a_min=a_min, a_max=a_max)
     source = contract.SOURCE_SEEDED_INIT
     if checkpoint is not None:
-        try:
-            state_dict = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        except (OSError, RuntimeError, ValueError, EOFError) as error:
-            raise ExportError(f"cannot load checkpoint {checkpoint}: {error}") from None
-        if not isinstance(state_dict, dict):
-            raise ExportError(f"checkpoint {checkpoint}: expected a state_dict, got {type(state_dict).__name__}")
+        state_dict = load_state_dict(checkpoint)
         try:
             actor.load_state_dict(state_dict, strict=True)
         except RuntimeError as error:  # missing/unexpected keys or shape mismatches, listed by torch
@@ -122,9 +157,12 @@ def trace_to_onnx(actor: Actor) -> onnx.ModelProto:
     return onnx.load_from_string(buffer.getvalue())
 
 
-def set_metadata(model: onnx.ModelProto, actor: Actor, seed: int, source: str) -> None:
-    """Write the `rsu.*` metadata the Rust loaders read (replacing any earlier values of those keys)."""
+def set_metadata(model: onnx.ModelProto, actor: Actor, seed: int, source: str,
+                 extra: dict[str, str] | None = None) -> None:
+    """Write the `rsu.*` metadata the Rust loaders read, and any `extra` keys (replacing earlier values of those
+    keys)."""
     values = {
+        **(extra or {}),
         contract.META_CONTRACT_VERSION: str(contract.CONTRACT_VERSION),
         contract.META_N_MAX: str(contract.N_MAX),
         contract.META_RELATIONS: str(contract.RELATIONS),
@@ -274,7 +312,7 @@ def golden_document(model_name: str, model_bytes: bytes, report: ParityReport) -
 def run(args: argparse.Namespace) -> None:
     actor, source = build_actor(args.seed, args.checkpoint, args.a_min, args.a_max)
     model = trace_to_onnx(actor)
-    set_metadata(model, actor, args.seed, source)
+    set_metadata(model, actor, args.seed, args.source or source, args.meta)
     verify_model(model, actor)
     model_bytes = model.SerializeToString()
 

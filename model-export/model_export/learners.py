@@ -272,16 +272,20 @@ class ParallelLearners:
         self._last_next_state = next_state
         self._send_all(("add", graph, actions, reward, omega, next_state, terminal))
 
-    def prefetch(self, batch_size: int, rng: np.random.Generator) -> Prefetched:
-        """Draw the next update's minibatch as `replay.sample(batch_size, rng)` would, and hand the other
-        learners their slots: they gather their shares and start on them at once, while this process acts and
-        steps the environment before it `complete`s the update with its own share (gathered here, so the
-        minibatch is the buffer's state now, whatever is stored in between; the mirrors store it after)."""
-        if batch_size < self.learners:
-            raise ValueError(f"batch size {batch_size} is smaller than the number of learners ({self.learners})")
+    def prefetch(self, batch_size: int, rng: np.random.Generator, *, vehicles: int | None = None) -> Prefetched:
+        """Draw the next update's minibatch as `replay.sample(batch_size, rng)` would (or, given `vehicles`, as
+        `replay.draw_by_vehicles(vehicles, rng)` does), and hand the other learners their slots: they gather
+        their shares and start on them at once, while this process acts and steps the environment before it
+        `complete`s the update with its own share (gathered here, so the minibatch is the buffer's state now,
+        whatever is stored in between; the mirrors store it after)."""
         if self._pending is not None:
             raise RuntimeError("prefetch called again before the previous minibatch's update was completed")
-        shares = self.shares(self.replay.draw(batch_size, rng))
+        slots = self.replay.draw(batch_size, rng) if vehicles is None else self.replay.draw_by_vehicles(vehicles, rng)
+        batch_size = len(slots)
+        if batch_size < self.learners:
+            raise ValueError(f"minibatch of {batch_size} graphs is smaller than the number of learners "
+                             f"({self.learners})")
+        shares = self.shares(slots)
         node_counts = [self.replay.next_state_vehicles(share) for share in shares]
         noise = self.agent.target_noise(sum(node_counts))  # one draw for the minibatch, as a lone learner's
         noise_parts = noise.split(node_counts)
@@ -307,6 +311,10 @@ class ParallelLearners:
     def update(self, batch_size: int, rng: np.random.Generator) -> UpdateInfo:
         """One TD3 update on a minibatch drawn as `replay.sample(batch_size, rng)` would draw it."""
         return self.complete(self.prefetch(batch_size, rng))
+
+    def update_by_vehicles(self, vehicles: int, rng: np.random.Generator) -> UpdateInfo:
+        """One TD3 update on a minibatch drawn as `replay.draw_by_vehicles(vehicles, rng)` would draw it."""
+        return self.complete(self.prefetch(0, rng, vehicles=vehicles))
 
     def _send(self, rank: int, control: Connection, message: tuple[Any, ...]) -> None:
         try:

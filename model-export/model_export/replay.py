@@ -95,6 +95,8 @@ class ReplayBuffer:
         # Vehicles in each slot's s', so that a minibatch's count (the smoothing noise's size, drawn before the
         # learners gather) is one vector sum instead of a Python loop over 256 graphs (~0.6 ms per update).
         self._next_vehicles = np.zeros(capacity, np.int64)
+        # Vehicles in each slot's s: what a minibatch sized by vehicles (`draw_by_vehicles`) counts.
+        self._vehicles = np.zeros(capacity, np.int64)
         self._position = 0  # next slot to write
         self._size = 0
         self.added = 0  # transitions ever added (a checkpoint cross-check)
@@ -131,6 +133,7 @@ class ReplayBuffer:
         self._omegas[i] = omega
         self._terminals[i] = terminal
         self._next_vehicles[i] = next_state.num_nodes
+        self._vehicles[i] = state.num_nodes
         self._position = (i + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
         self.added += 1
@@ -144,6 +147,18 @@ class ReplayBuffer:
         if self._size == 0:
             raise ValueError("cannot sample from an empty buffer")
         return rng.integers(0, self._size, size=batch_size)
+
+    def draw_by_vehicles(self, vehicles: int, rng: np.random.Generator) -> np.ndarray:
+        """A minibatch sized by vehicles rather than graphs: the shortest prefix of `vehicles` uniform draws (with
+        replacement) whose states hold at least `vehicles` vehicles together, or all of them (every stored
+        state has at least one vehicle, so that many draws always suffice). One draw from `rng` of a fixed size,
+        so the generator moves the same way whatever the graphs hold. The cost of an update follows its
+        vehicles and edges, so this keeps it steady while the traffic a policy lets in grows."""
+        if vehicles <= 0:
+            raise ValueError(f"vehicles must be positive, got {vehicles}")
+        candidates = self.draw(vehicles, rng)
+        reached = np.cumsum(self._vehicles[candidates]) >= vehicles
+        return candidates[: int(np.argmax(reached)) + 1]
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
         """The transitions at the given slots, packed (also used by tests to build a fixed batch)."""
@@ -286,6 +301,7 @@ class ReplayBuffer:
             buffer._omegas[:n] = data["omegas"]
             buffer._terminals[:n] = data["terminals"]
             buffer._next_vehicles[:n] = node_counts[data["next_rows"]]
+            buffer._vehicles[:n] = node_counts[data["state_rows"]]
             buffer._size = n
             buffer._position = int(data["position"])
             buffer.added = int(data["added"])

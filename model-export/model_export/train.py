@@ -1,7 +1,7 @@
 """Train the ω-conditioned actor with TD3 in real SUMO, through `sim-harness serve --stdio`.
 
-    python -m model_export.train --scenario paper|reference --steps 300000 --seed S [--out runs/<scenario>/seed<S>]
-        [--resume] [--harness PATH] [--start-steps 25000] [--batch-size 256] [--eval-every 5000]
+    python -m model_export.train --scenario paper|reference --steps 300000 --seed S [--out DIR] [--resume]
+        [--checkpoint-every-s 600] [--harness PATH] [--start-steps 25000] [--batch-size 256] [--eval-every 5000]
         [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
         [--episode-duration 0] [--shield off|on] [--threads 1] [--learners 1] [--eval-sumo traci|libsumo]
         [--env-sumo traci|libsumo]
@@ -20,15 +20,22 @@ The loop, top to bottom:
   the shield off, i.e. by the RSU's own runtime, exactly as a shipped model would be;
 - the best evaluation by the reference's rule (fewest collisions, then more Pareto points, then higher
   hypervolume) is kept as `best.onnx` and `best_actor.pt`;
-- every evaluation ends with a checkpoint (networks, optimizers, generators, counters, replay buffer, logs);
-  `--resume` continues from it and gives the same run as one never interrupted. Checkpoints are taken at
-  episode ends because a SUMO episode cannot be saved mid-way; for the same reason a run stops at the end of
-  the episode in which it reaches `--steps` (and checkpoints there).
+- every evaluation ends with a checkpoint (networks, optimizers, generators, counters, replay buffer, logs), and
+  so does any episode end after which the next checkpoint would come more than `--checkpoint-every-s` of wall
+  time after the last one; `--resume` continues from the latest and gives the same run as one never
+  interrupted (a run killed between checkpoints, or while writing one, resumes from the one before and redoes
+  the episodes since, identically). Checkpoints are taken at episode ends because a SUMO episode cannot be
+  saved mid-way; for the same reason a run stops at the end of the episode in which it reaches `--steps` (and
+  checkpoints there).
+
+The run directory `--out` defaults to `<runs>/<scenario>/seed<S>`, where `<runs>` is `$RSU_RUNS`, else
+`~/rsu-runs`: outside the work tree, so that a run outlives the checkout it was started from
+(`model_export.plan` continues a committed plan of such runs). It is printed at start.
 
 Outputs in `--out`: `training.csv` (one row per evaluation), `episodes.csv`, `best.onnx`, `best_actor.pt`,
 `actor.pt` (latest actor state_dict; both `.pt` files load with `model_export.export --checkpoint`),
-`checkpoint/`, `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written
-atomically.
+`checkpoint/`, `status.json` (the run's position, written with each checkpoint: what `model_export.plan`
+reads), `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written atomically.
 
 Cost (reference scenario, release harness with libsumo, 2-core AVX2 VM, 2026-12-18, `--learners 2 --eval-sumo
 libsumo --env-sumo libsumo`, the minibatch split equally): a whole 300 000-step run took 0.92 h (seed 8), 11.1 ms
@@ -93,9 +100,15 @@ TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "
 EPISODE_COLUMNS = ("episode", "start_step", "steps", "seed", "sumo_seed", "omega", "return", "r_eff", "r_env",
                    "r_saf", "collisions", "arrivals", "terminated")
 PROGRESS_EVERY_S = 30.0
+CHECKPOINT_EVERY_S = 600.0
+"""Default upper bound on the wall time between two checkpoints (`--checkpoint-every-s`)."""
+RUNS_ENV = "RSU_RUNS"
+"""Environment variable naming the folder that holds run directories by default (else `~/rsu-runs`)."""
 # Settings a resumed run must share with the run it continues (`--steps` may grow).
-RESUME_KEYS = ("scenario", "seed", "start_steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes",
-               "eval_duration", "episode_duration", "shield")
+RESUME_KEYS = ("scenario", "seed", "start_steps", "batch_size", "batch_vehicles", "eval_every", "eval_omegas",
+               "eval_episodes", "eval_duration", "episode_duration", "shield")
+RESUME_DEFAULTS: dict[str, Any] = {"batch_vehicles": None}
+"""Values of resume settings that checkpoints older than the setting itself were trained with."""
 
 
 class TrainError(RuntimeError):
@@ -107,12 +120,22 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--scenario", choices=("paper", "reference"), required=True)
     parser.add_argument("--steps", type=int, default=300_000, help="environment steps (at least; see above)")
     parser.add_argument("--seed", type=int, required=True)
-    parser.add_argument("--out", type=Path, default=None, help="default runs/<scenario>/seed<S>")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"run directory (default ${RUNS_ENV}/<scenario>/seed<S>, ${RUNS_ENV} defaulting to "
+                             f"~/rsu-runs)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
+    parser.add_argument("--checkpoint-every-s", type=float, default=CHECKPOINT_EVERY_S,
+                        help="checkpoint at an episode end when the next one would otherwise come more than this "
+                             "many wall-clock seconds after the last (evaluations checkpoint too); 0: every "
+                             "episode end")
     parser.add_argument("--harness", type=Path, default=None,
                         help="sim-harness binary (default $SIM_HARNESS, else target/release/sim-harness)")
     parser.add_argument("--start-steps", type=int, default=TD3Config.start_steps)
-    parser.add_argument("--batch-size", type=int, default=TD3Config.batch_size)
+    parser.add_argument("--batch-size", type=int, default=TD3Config.batch_size, help="graphs per minibatch")
+    parser.add_argument("--batch-vehicles", type=int, default=None,
+                        help="size each minibatch by vehicles instead of graphs: the fewest drawn graphs holding at "
+                             "least this many vehicles (replaces --batch-size; a busy junction's graphs hold more "
+                             "vehicles, and an update's cost follows them)")
     parser.add_argument("--eval-every", type=int, default=5000)
     parser.add_argument("--eval-omegas", type=int, default=11)
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per ω (reference scenario)")
@@ -143,7 +166,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         help="safety shield while training (off: the policy learns from its own collisions)")
     args = parser.parse_args(argv)
     if args.out is None:
-        args.out = Path("runs") / args.scenario / f"seed{args.seed}"
+        args.out = default_run_dir(args.scenario, args.seed)
+    if not args.checkpoint_every_s >= 0:
+        parser.error(f"--checkpoint-every-s must be a number of seconds >= 0, got {args.checkpoint_every_s}")
     for name in ("steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs", "threads",
                  "learners"):
         if getattr(args, name) <= 0:
@@ -155,7 +180,20 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                      f"{args.lead_share} with --learners {args.learners}")
     if args.batch_size < args.learners:
         parser.error(f"--batch-size {args.batch_size} is smaller than --learners {args.learners}")
+    if args.batch_vehicles is not None and args.batch_vehicles < max(args.learners, 1):
+        parser.error(f"--batch-vehicles must be at least 1 and at least --learners ({args.learners}), got "
+                     f"{args.batch_vehicles}")
     return args
+
+
+def runs_root() -> Path:
+    """Where run directories live unless told otherwise: `$RSU_RUNS`, else `~/rsu-runs`."""
+    configured = os.environ.get(RUNS_ENV)
+    return Path(configured).expanduser() if configured else Path.home() / "rsu-runs"
+
+
+def default_run_dir(scenario: str, seed: int) -> Path:
+    return runs_root() / scenario / f"seed{seed}"
 
 
 def resolve_harness(harness: Path | None) -> Path:
@@ -330,6 +368,20 @@ def save_checkpoint(out: Path, args: argparse.Namespace, agent: TD3, buffer: Rep
     for old in directory.glob("replay-*.npz"):
         if old.name != replay_name:
             old.unlink()
+    write_status(out, args, run, wall_s)
+
+
+def write_status(out: Path, args: argparse.Namespace, run: RunState, wall_s: float) -> None:
+    """`status.json`: where the checkpoint stands, small and plain, for `model_export.plan` and for people."""
+    # Strict JSON: a loss before any update is NaN in the CSV and null here.
+    last = ({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+             for k, v in run.training_rows[-1].items()} if run.training_rows else None)
+    status = {
+        "scenario": args.scenario, "seed": args.seed, "step": run.step, "steps": args.steps,
+        "episodes": run.episodes, "wall_s": round(wall_s, 3), "finished": run.step >= args.steps,
+        "best": run.best, "last_eval": last,
+    }
+    export.atomic_write_bytes(out / "status.json", (json.dumps(status, indent=2) + "\n").encode("utf-8"))
 
 
 def load_checkpoint(out: Path, args: argparse.Namespace, agent: TD3,
@@ -343,7 +395,8 @@ def load_checkpoint(out: Path, args: argparse.Namespace, agent: TD3,
     if state.get("version") != CHECKPOINT_VERSION:
         raise TrainError(f"{path}: checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
     settings = {key: getattr(args, key) for key in RESUME_KEYS}
-    differing = {k: (state["settings"][k], v) for k, v in settings.items() if state["settings"][k] != v}
+    saved = {k: state["settings"].get(k, RESUME_DEFAULTS.get(k)) for k in settings}
+    differing = {k: (saved[k], v) for k, v in settings.items() if saved[k] != v}
     if differing:
         raise TrainError(f"--resume with settings other than the checkpoint's (checkpoint, now): {differing}")
     agent.load_state_dict(state["agent"])
@@ -376,6 +429,7 @@ def train(args: argparse.Namespace) -> RunState:
     torch.set_num_threads(args.threads)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    print(f"[train] run directory: {out.resolve()}", file=sys.stderr)
     config = TD3Config(batch_size=args.batch_size, start_steps=args.start_steps)
     agent = TD3(config, seed=args.seed)
     # One generator for ω, random start actions, exploration noise and minibatch sampling: one state to save.
@@ -422,9 +476,18 @@ def train(args: argparse.Namespace) -> RunState:
               file=sys.stderr)
         checkpoint()
 
+    last_checkpoint = time.perf_counter()
+
     def checkpoint() -> None:
+        nonlocal last_checkpoint
         write_logs(out, run)
         save_checkpoint(out, args, agent, buffer, rng, run, wall_s())
+        last_checkpoint = time.perf_counter()
+
+    def checkpoint_due(episode_wall_s: float) -> bool:
+        """Whether waiting for the next episode end would stretch the gap between checkpoints past the bound
+        (the next episode is assumed to take as long as the last)."""
+        return time.perf_counter() - last_checkpoint + episode_wall_s > args.checkpoint_every_s
 
     env: IntersectionEnv | None = None
     try:
@@ -432,7 +495,8 @@ def train(args: argparse.Namespace) -> RunState:
             evaluate_and_checkpoint()  # step 0: the untrained policy
         env = IntersectionEnv(scenario=args.scenario, duration_s=args.episode_duration, shield=args.shield == "on",
                               harness=str(harness), work_dir=str(out / "env"), sumo=args.env_sumo)
-        run_episodes(args, agent, env, rng, buffer, run, learners, evaluate_and_checkpoint, checkpoint)
+        run_episodes(args, agent, env, rng, buffer, run, learners, evaluate_and_checkpoint, checkpoint,
+                     checkpoint_due)
     finally:
         if env is not None:
             env.close()
@@ -445,14 +509,17 @@ def train(args: argparse.Namespace) -> RunState:
 
 def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng: np.random.Generator,
                  buffer: ReplayBuffer, run: RunState, learners: ParallelLearners | None,
-                 evaluate_and_checkpoint: Callable[[], None], checkpoint: Callable[[], None]) -> None:
-    """Episodes until `args.steps`: acting, storing, one update per step after the start steps, evaluations."""
+                 evaluate_and_checkpoint: Callable[[], None], checkpoint: Callable[[], None],
+                 checkpoint_due: Callable[[float], bool]) -> None:
+    """Episodes until `args.steps`: acting, storing, one update per step after the start steps, evaluations,
+    checkpoints."""
     a_min, a_max = agent.a_min, agent.a_max
     last_progress = time.perf_counter()
     steps_at_progress = run.step
     phases = np.zeros(4)  # act, env, learn (and of it waiting) seconds since the last progress line
     while run.step < args.steps:
         # ---- one episode: one ω, one scenario seed ----
+        episode_started = time.perf_counter()
         omega = float(np.float32(rng.uniform(0.0, 1.0)))  # as the harness will hold it (f32)
         seed = episode_seed(args.seed, run.episodes)
         observation, info = env.reset(seed=seed, options={"omega": omega})
@@ -467,8 +534,12 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             # learners, handed out) now, the other learners work on their shares while this one acts.
             prefetched: Prefetched | Transitions | None = None
             if run.step >= args.start_steps and len(buffer) > 0:
-                prefetched = (learners.prefetch(args.batch_size, rng) if learners is not None
-                              else buffer.gather(buffer.draw(args.batch_size, rng)))
+                if learners is not None:
+                    prefetched = learners.prefetch(args.batch_size, rng, vehicles=args.batch_vehicles)
+                elif args.batch_vehicles is not None:
+                    prefetched = buffer.gather(buffer.draw_by_vehicles(args.batch_vehicles, rng))
+                else:
+                    prefetched = buffer.gather(buffer.draw(args.batch_size, rng))
             started = time.perf_counter()
             if run.step < args.start_steps:
                 actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
@@ -534,10 +605,10 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             "r_eff": float(totals[0]), "r_env": float(totals[1]), "r_saf": float(totals[2]),
             "collisions": collisions, "arrivals": arrivals, "terminated": int(terminated),
         })
-        # ---- at an episode end: evaluate when due, checkpoint at the end of the run ----
+        # ---- at an episode end: evaluate when due, checkpoint at the end of the run and when time says ----
         if run.step >= run.next_eval:
             evaluate_and_checkpoint()
-        elif run.step >= args.steps:
+        elif run.step >= args.steps or checkpoint_due(time.perf_counter() - episode_started):
             checkpoint()
 
 

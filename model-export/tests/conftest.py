@@ -13,6 +13,13 @@ from model_export.networks import Actor
 from model_export.scenes import Scene
 
 
+@pytest.fixture(autouse=True)
+def private_runs_root(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No test touches the default run directory (~/rsu-runs, where real training runs live): every default
+    run path of a test resolves under a temporary folder."""
+    monkeypatch.setenv("RSU_RUNS", str(tmp_path_factory.mktemp("rsu-runs")))
+
+
 @pytest.fixture
 def one_torch_thread() -> Iterator[None]:
     """As in training (train.py): on a shared 2-core machine, more threads oversubscribe and run 50× slower."""

@@ -102,6 +102,27 @@ def test_checkpoint_source_and_bounds(tmp_path: Path) -> None:
     np.testing.assert_array_equal(numpy_helper.to_array(weight), trained.conv1.relation_weight.detach().numpy())
 
 
+def test_an_exported_model_is_a_checkpoint_and_metadata_can_be_added(exported: Path, tmp_path: Path) -> None:
+    """A training run keeps each evaluation's ONNX file; exporting from one gives the same weights, with the
+    source and the extra metadata given."""
+    out = _export(tmp_path, "--checkpoint", str(exported), "--source", "train:paper:seed1:step5000",
+                  "--meta", "rsu.train.step=5000", "--meta", "rsu.train.scenario=paper")
+    model, original = onnx.load(out), onnx.load(exported)
+    props = {p.key: p.value for p in model.metadata_props}
+    assert props["rsu.source"] == "train:paper:seed1:step5000"
+    assert (props["rsu.train.step"], props["rsu.train.scenario"]) == ("5000", "paper")
+    weights = {i.name: numpy_helper.to_array(i) for i in original.graph.initializer}
+    for initializer in model.graph.initializer:
+        np.testing.assert_array_equal(numpy_helper.to_array(initializer), weights[initializer.name])
+    with pytest.raises(SystemExit):
+        _export(tmp_path, "--meta", "rsu.source=forged")
+    with pytest.raises(SystemExit):
+        _export(tmp_path, "--meta", "no-equals-sign")
+    (tmp_path / "garbage.onnx").write_bytes(b"not a model")
+    with pytest.raises(SystemExit, match="cannot load checkpoint"):
+        _export(tmp_path, "--checkpoint", str(tmp_path / "garbage.onnx"))
+
+
 def test_bad_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
     checkpoint = tmp_path / "wrong.pt"
     torch.save({"node_encoder.weight": torch.zeros(64, 4)}, checkpoint)

@@ -52,6 +52,20 @@ def test_two_learners_give_one_learners_update(buffer: ReplayBuffer, lead_share:
     assert torch.equal(shared.noise_generator.get_state(), lone.noise_generator.get_state())
 
 
+def test_two_learners_share_a_minibatch_sized_by_vehicles(buffer: ReplayBuffer) -> None:
+    """With `vehicles`, the learners split the minibatch `draw_by_vehicles` gives, and update as one learner
+    would on it."""
+    config = small_config()
+    lone, shared = TD3(config, seed=4), TD3(config, seed=4)
+    lone_rng, shared_rng = np.random.default_rng(8), np.random.default_rng(8)
+    with ParallelLearners(shared, buffer, learners=2) as learners:
+        for _ in range(2):
+            expected = lone.update(buffer.batch(buffer.draw_by_vehicles(60, lone_rng)))
+            got = learners.update_by_vehicles(60, shared_rng)
+            assert got.critic_loss == pytest.approx(expected.critic_loss, rel=1e-5)
+    assert shared_rng.integers(1 << 30) == lone_rng.integers(1 << 30)
+
+
 def test_an_odd_minibatch_splits_and_a_too_small_one_is_refused(buffer: ReplayBuffer) -> None:
     config = small_config()
     lone, shared = TD3(config, seed=2), TD3(config, seed=2)

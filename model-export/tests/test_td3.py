@@ -238,6 +238,24 @@ def test_next_state_vehicles_counts_what_gather_gives(buffer: ReplayBuffer, tmp_
         buffer.next_state_vehicles(np.array([1, 64]))
 
 
+def test_a_minibatch_sized_by_vehicles_is_the_shortest_prefix_reaching_them(buffer: ReplayBuffer,
+                                                                           tmp_path: Path) -> None:
+    """`draw_by_vehicles(V)` takes V uniform draws (as `draw(V)` would, so the generator moves alike) and keeps
+    the shortest prefix whose states hold at least V vehicles; the same after a save and load."""
+    for vehicles in (1, 7, 40, 200):
+        slots = buffer.draw_by_vehicles(vehicles, np.random.default_rng(vehicles))
+        candidates = buffer.draw(vehicles, np.random.default_rng(vehicles))
+        assert np.array_equal(slots, candidates[: len(slots)])
+        counts = buffer.gather(slots).states.node_counts
+        assert counts.sum() >= vehicles and counts[:-1].sum() < vehicles
+    buffer.save(tmp_path / "replay.npz")
+    loaded = ReplayBuffer.load(tmp_path / "replay.npz")
+    assert np.array_equal(loaded.draw_by_vehicles(50, np.random.default_rng(2)),
+                          buffer.draw_by_vehicles(50, np.random.default_rng(2)))
+    with pytest.raises(ValueError, match="vehicles must be positive"):
+        buffer.draw_by_vehicles(0, np.random.default_rng(0))
+
+
 def test_replay_save_load_round_trip(tmp_path: Path) -> None:
     rng = np.random.default_rng(9)
     buffer = ReplayBuffer(capacity=50)

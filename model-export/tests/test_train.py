@@ -4,6 +4,7 @@ in-training evaluation through `sim-harness eval`, checkpoints, and resume equiv
 from __future__ import annotations
 
 import csv
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -105,24 +106,98 @@ def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, t
                         "--golden-scenes", str(tmp_path / "none.json")]) == 0
 
 
+def assert_same_run(a: Path, b: Path) -> None:
+    """Same actor bits, same episodes, same evaluations (but their timings)."""
+    actor_a = torch.load(a / "actor.pt", weights_only=True)
+    actor_b = torch.load(b / "actor.pt", weights_only=True)
+    assert actor_a.keys() == actor_b.keys()
+    for name, tensor in actor_a.items():
+        assert torch.equal(tensor, actor_b[name]), name
+    assert read_csv(a / "episodes.csv") == read_csv(b / "episodes.csv")
+
+    def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
+        return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
+
+    assert without_timing(read_csv(a / "training.csv")) == without_timing(read_csv(b / "training.csv"))
+
+
 def test_resumed_run_equals_an_uninterrupted_one(straight: Path, tmp_path: Path) -> None:
     ends = episode_ends(straight)
     first = run(tmp_path, 150)
     assert first.step == first_end_past(ends, 150)  # stopped at the end of the episode in which it reached 150
     resumed = run(tmp_path, 300, "--resume")
     assert resumed.step == ends[-1]
-    straight_actor = torch.load(straight / "actor.pt", weights_only=True)
-    resumed_actor = torch.load(tmp_path / "actor.pt", weights_only=True)
-    assert straight_actor.keys() == resumed_actor.keys()
-    for name, tensor in straight_actor.items():
-        assert torch.equal(tensor, resumed_actor[name]), name
-    assert read_csv(tmp_path / "episodes.csv") == read_csv(straight / "episodes.csv")
-
-    def without_timing(rows: list[dict[str, str]]) -> list[dict[str, str]]:
-        return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
-
-    assert without_timing(read_csv(tmp_path / "training.csv")) == without_timing(read_csv(straight / "training.csv"))
+    assert_same_run(tmp_path, straight)
     assert (tmp_path / "best.onnx").read_bytes() == (straight / "best.onnx").read_bytes()
+
+
+class Killed(BaseException):
+    """Stands for the process being killed: not an Exception, so nothing in the trainer handles it."""
+
+
+def test_a_run_killed_while_writing_a_checkpoint_resumes_from_the_one_before(
+        straight: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Checkpoints at every episode end (`--checkpoint-every-s 0`); the run is killed after the third one's
+    replay file is written but before its state is: the resumed run starts from the second checkpoint, redoes
+    the episodes since, and ends as the uninterrupted run."""
+    real_save = train.atomic_torch_save
+    states_written = []
+
+    def killed_on_third_state(obj: object, path: Path) -> None:
+        if path.name == "state.pt":
+            if len(states_written) == 2:
+                raise Killed
+            states_written.append(obj["run"]["step"])  # type: ignore[index]
+        real_save(obj, path)
+
+    monkeypatch.setattr(train, "atomic_torch_save", killed_on_third_state)
+    with pytest.raises(Killed):
+        run(tmp_path, 300, "--checkpoint-every-s", "0")
+    monkeypatch.setattr(train, "atomic_torch_save", real_save)
+    checkpoint = tmp_path / "checkpoint"
+    # The previous checkpoint is whole: its state and its replay file; the third's replay file is an orphan.
+    state = torch.load(checkpoint / "state.pt", weights_only=True)
+    assert state["run"]["step"] == states_written[-1]
+    assert (checkpoint / state["replay"]).is_file() and len(list(checkpoint.glob("replay-*.npz"))) == 2
+    status = json.loads((tmp_path / "status.json").read_text())
+    assert status["step"] == states_written[-1] and not status["finished"]
+    resumed = run(tmp_path, 300, "--resume", "--checkpoint-every-s", "0")
+    assert resumed.step == episode_ends(straight)[-1]
+    assert_same_run(tmp_path, straight)
+    assert len(list(checkpoint.glob("replay-*.npz"))) == 1  # the orphan went with the next checkpoint
+    assert json.loads((tmp_path / "status.json").read_text())["finished"]
+
+
+def test_the_checkpoint_interval_bounds_the_gap_between_checkpoints(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """With a bound far above the run's length only the evaluation (step 0) and the run's end checkpoint; with 0
+    every episode end does."""
+    steps_saved: list[int] = []
+    real_save = train.atomic_torch_save
+
+    def recording(obj: object, path: Path) -> None:
+        if path.name == "state.pt":
+            steps_saved.append(obj["run"]["step"])  # type: ignore[index]
+        real_save(obj, path)
+
+    monkeypatch.setattr(train, "atomic_torch_save", recording)
+    run(tmp_path / "rare", 120, "--eval-every", "1000", "--checkpoint-every-s", "100000")
+    assert [int(r["step"]) for r in read_csv(tmp_path / "rare" / "training.csv")] == [0]
+    assert steps_saved == [0, episode_ends(tmp_path / "rare")[-1]]
+    steps_saved.clear()
+    run(tmp_path / "every", 120, "--eval-every", "1000", "--checkpoint-every-s", "0")
+    assert steps_saved == [0, *episode_ends(tmp_path / "every")]
+
+
+def test_the_default_run_directory_is_outside_the_work_tree(monkeypatch: pytest.MonkeyPatch,
+                                                            tmp_path: Path) -> None:
+    monkeypatch.setenv(train.RUNS_ENV, str(tmp_path / "runs"))
+    args = train.parse_args(["--scenario", "paper", "--seed", "4"])
+    assert args.out == tmp_path / "runs" / "paper" / "seed4"
+    monkeypatch.delenv(train.RUNS_ENV)
+    assert train.default_run_dir("reference", 2) == Path.home() / "rsu-runs" / "reference" / "seed2"
+    with pytest.raises(SystemExit):
+        train.parse_args(["--scenario", "paper", "--seed", "4", "--checkpoint-every-s", "-1"])
 
 
 def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> None:
@@ -133,14 +208,22 @@ def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> N
     run(tmp_path / "resumed", 150, *two)
     resumed = run(tmp_path / "resumed", 300, *two, "--resume")
     assert resumed.step == uninterrupted.step and resumed.episodes == uninterrupted.episodes
-    straight_actor = torch.load(tmp_path / "straight" / "actor.pt", weights_only=True)
-    resumed_actor = torch.load(tmp_path / "resumed" / "actor.pt", weights_only=True)
-    for name, tensor in straight_actor.items():
-        assert torch.equal(tensor, resumed_actor[name]), name
-    assert read_csv(tmp_path / "resumed" / "episodes.csv") == read_csv(tmp_path / "straight" / "episodes.csv")
+    assert_same_run(tmp_path / "resumed", tmp_path / "straight")
     # Learner 0's waits at the gradient barriers are a part of its learning time.
     rows = read_csv(tmp_path / "straight" / "training.csv")
     assert all(0.0 <= float(r["learn_wait_s"]) <= float(r["learn_s"]) for r in rows)
+
+
+def test_a_run_with_minibatches_sized_by_vehicles_resumes_exactly(tmp_path: Path) -> None:
+    """`--batch-vehicles` replaces `--batch-size`; the run is as reproducible and resumable as any."""
+    sized = ("--batch-vehicles", "60")
+    uninterrupted = run(tmp_path / "straight", 300, *sized)
+    run(tmp_path / "resumed", 150, *sized)
+    resumed = run(tmp_path / "resumed", 300, *sized, "--resume")
+    assert resumed.step == uninterrupted.step
+    assert_same_run(tmp_path / "resumed", tmp_path / "straight")
+    with pytest.raises(train.TrainError, match="batch_vehicles"):  # a checkpoint keeps how it was trained
+        run(tmp_path / "resumed", 450, "--resume")
 
 
 @pytest.mark.parametrize("extra", [["--lead-share", "0.4"], ["--learners", "2", "--lead-share", "1"]])
