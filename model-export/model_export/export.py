@@ -311,8 +311,9 @@ def golden_document(model_name: str, model_bytes: bytes, report: ParityReport) -
 
 def run(args: argparse.Namespace) -> None:
     actor, source = build_actor(args.seed, args.checkpoint, args.a_min, args.a_max)
+    source = args.source or source
     model = trace_to_onnx(actor)
-    set_metadata(model, actor, args.seed, args.source or source, args.meta)
+    set_metadata(model, actor, args.seed, source, args.meta)
     verify_model(model, actor)
     model_bytes = model.SerializeToString()
 

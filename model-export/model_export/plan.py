@@ -10,7 +10,8 @@ A plan (TOML) names runs: scenario, seed, steps and the options of `model_export
 `<scenario>/seed<S>`), outside the work tree, so it survives the checkout it was started from.
 
 - `resume` starts one worker in the background (a new session, detached from the shell) and returns; the worker
-  runs the plan's unfinished runs one after another (on two cores one run owns the machine), each continued
+  runs the plan's unfinished runs one after another (on two cores one run owns the machine), reading the plan
+  again before each run (an edited plan takes effect at the next run), each continued
   from its last checkpoint with `--resume`, or from zero where its directory has no checkpoint (gone with a
   machine, or killed before the first) — which it says, in its log and in the run's `provenance.csv`. A second
   `resume` while a worker lives says so and starts nothing (a lock file, `<runs>/plan.lock`, held by the worker).
@@ -219,58 +220,71 @@ def log(stream: TextIO, message: str) -> None:
     stream.flush()
 
 
-def run_plan(plan: list[PlannedRun], runs: Path, harness: Path, stream: TextIO) -> dict[str, str]:
-    """Carry out the plan's unfinished runs in order, one at a time; returns each run's outcome
-    ('finished', 'failed'). The caller holds the lock."""
+def run_plan(plan_path: Path, runs: Path, harness: Path, stream: TextIO) -> dict[str, str]:
+    """Carry out the plan's unfinished runs in order, one at a time, reading the plan file again before each
+    run (so a plan edited while its worker runs takes effect at the next run; a plan that no longer reads is
+    logged and the last good one kept); returns each run's outcome ('finished', 'failed'). The caller holds
+    the lock."""
     outcomes: dict[str, str] = {}
-    for run in plan:
-        directory = run.directory(runs)
-        if is_finished(run, runs):
-            outcomes[run.name] = "finished"
-            continue
-        for attempt in range(1, ATTEMPTS + 1):
-            resume = has_checkpoint(directory)
-            status = read_status(directory) if resume else None
-            if resume:
-                note = f"resumed from its checkpoint at step {status['step'] if status else '?'}"
-            elif directory.exists():
-                note = "no checkpoint in its directory: starting from zero"
-            else:
-                note = "its directory is gone (or was never made): starting from zero"
-            log(stream, f"{run.name}: {note} (attempt {attempt}/{ATTEMPTS}); log {directory / 'train.log'}")
-            directory.mkdir(parents=True, exist_ok=True)
-            commit, dirty = code_version()
-            append_provenance(directory, {
-                "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "from_step": status["step"] if status else 0,
-                "commit": commit, "dirty": int(dirty), "resumed": int(resume), "note": note})
-            command = [sys.executable, "-m", "model_export.train", *run.train_args(runs, harness, resume)]
-            with open(directory / "train.log", "ab") as train_log:
-                train_log.write(f"== {' '.join(command)}\n".encode())
-                train_log.flush()
-                completed = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=train_log,
-                                           stderr=subprocess.STDOUT, check=False, cwd=REPO_ROOT)
-            if completed.returncode == 0 and is_finished(run, runs):
-                log(stream, f"{run.name}: finished")
+    plan = load_plan(plan_path)
+    while True:
+        try:
+            plan = load_plan(plan_path)
+        except PlanError as error:
+            log(stream, f"the plan no longer reads ({error}); going on with the last one read")
+        for run in plan:
+            if run.name not in outcomes and is_finished(run, runs):
                 outcomes[run.name] = "finished"
-                break
-            log(stream, f"{run.name}: training exited with {completed.returncode} (see {directory / 'train.log'})")
-        else:
-            log(stream, f"{run.name}: failed {ATTEMPTS} times; moving on")
-            outcomes[run.name] = "failed"
+        pending = [run for run in plan if run.name not in outcomes]
+        if not pending:
+            break
+        outcomes[pending[0].name] = run_one(pending[0], runs, harness, stream)
     log(stream, "plan done: " + ", ".join(f"{name} {outcome}" for name, outcome in outcomes.items()))
     return outcomes
 
 
+def run_one(run: PlannedRun, runs: Path, harness: Path, stream: TextIO) -> str:
+    """Train one run to its end, from its checkpoint or from zero, retrying up to `ATTEMPTS` times."""
+    directory = run.directory(runs)
+    for attempt in range(1, ATTEMPTS + 1):
+        resume = has_checkpoint(directory)
+        status = read_status(directory) if resume else None
+        if resume:
+            note = f"resumed from its checkpoint at step {status['step'] if status else '?'}"
+        elif directory.exists():
+            note = "no checkpoint in its directory: starting from zero"
+        else:
+            note = "its directory is gone (or was never made): starting from zero"
+        log(stream, f"{run.name}: {note} (attempt {attempt}/{ATTEMPTS}); log {directory / 'train.log'}")
+        directory.mkdir(parents=True, exist_ok=True)
+        commit, dirty = code_version()
+        append_provenance(directory, {
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "from_step": status["step"] if status else 0,
+            "commit": commit, "dirty": int(dirty), "resumed": int(resume), "note": note})
+        command = [sys.executable, "-m", "model_export.train", *run.train_args(runs, harness, resume)]
+        with open(directory / "train.log", "ab") as train_log:
+            train_log.write(f"== {' '.join(command)}\n".encode())
+            train_log.flush()
+            completed = subprocess.run(command, stdin=subprocess.DEVNULL, stdout=train_log,
+                                       stderr=subprocess.STDOUT, check=False, cwd=REPO_ROOT)
+        if completed.returncode == 0 and is_finished(run, runs):
+            log(stream, f"{run.name}: finished")
+            return "finished"
+        log(stream, f"{run.name}: training exited with {completed.returncode} (see {directory / 'train.log'})")
+    log(stream, f"{run.name}: failed {ATTEMPTS} times; moving on")
+    return "failed"
+
+
 def work(plan_path: Path, runs: Path, harness: Path) -> int:
     """The worker: take the lock, run the plan, log to `<runs>/plan.log` (and stdout when it is a terminal)."""
-    plan = load_plan(plan_path)
+    load_plan(plan_path)  # a plan that does not read fails here, before the lock
     with worker_lock(runs) as held:
         if not held:
             print(f"a plan worker is already running (pid {worker_pid(runs)}); nothing started", file=sys.stderr)
             return 0
         with open(runs / LOG_NAME, "a") as stream:
             log(stream, f"worker {os.getpid()}: plan {plan_path}, runs in {runs}, harness {harness}")
-            outcomes = run_plan(plan, runs, harness, stream)
+            outcomes = run_plan(plan_path, runs, harness, stream)
     return 0 if all(outcome == "finished" for outcome in outcomes.values()) else 1
 
 

@@ -12,7 +12,7 @@ The loop, top to bottom:
   (seed, episode index) and is logged (`episodes.csv`), so every SUMO run can be repeated;
 - the first `--start-steps` steps act uniformly at random, later ones with π(s) + N(0, 0.5²), clipped;
 - every transition with at least one vehicle goes to the replay buffer with its ω; after the start steps, one
-  TD3 update per environment step (with `--learners 2` shared by two processes, `learners.py`), on a minibatch
+  TD3 update per environment step (or every `--update-every`-th step) (with `--learners 2` shared by two processes, `learners.py`), on a minibatch
   drawn from the buffer as it stood when the step began: the step's own transition can be drawn from the next
   update on, and the other learners work on their shares while this process acts and steps the environment;
 - evaluation at step 0 and at the end of the first episode after each multiple of `--eval-every`: the actor is
@@ -105,9 +105,9 @@ CHECKPOINT_EVERY_S = 600.0
 RUNS_ENV = "RSU_RUNS"
 """Environment variable naming the folder that holds run directories by default (else `~/rsu-runs`)."""
 # Settings a resumed run must share with the run it continues (`--steps` may grow).
-RESUME_KEYS = ("scenario", "seed", "start_steps", "batch_size", "batch_vehicles", "eval_every", "eval_omegas",
-               "eval_episodes", "eval_duration", "episode_duration", "shield")
-RESUME_DEFAULTS: dict[str, Any] = {"batch_vehicles": None}
+RESUME_KEYS = ("scenario", "seed", "start_steps", "batch_size", "batch_vehicles", "update_every", "eval_every",
+               "eval_omegas", "eval_episodes", "eval_duration", "episode_duration", "shield")
+RESUME_DEFAULTS: dict[str, Any] = {"batch_vehicles": None, "update_every": 1}
 """Values of resume settings that checkpoints older than the setting itself were trained with."""
 
 
@@ -136,6 +136,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         help="size each minibatch by vehicles instead of graphs: the fewest drawn graphs holding at "
                              "least this many vehicles (replaces --batch-size; a busy junction's graphs hold more "
                              "vehicles, and an update's cost follows them)")
+    parser.add_argument("--update-every", type=int, default=1,
+                        help="one TD3 update every this many environment steps after the start steps (1: every "
+                             "step, as TD3; most of an update's cost is fixed, so 2 halves the learning time)")
     parser.add_argument("--eval-every", type=int, default=5000)
     parser.add_argument("--eval-omegas", type=int, default=11)
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per ω (reference scenario)")
@@ -169,8 +172,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         args.out = default_run_dir(args.scenario, args.seed)
     if not args.checkpoint_every_s >= 0:
         parser.error(f"--checkpoint-every-s must be a number of seconds >= 0, got {args.checkpoint_every_s}")
-    for name in ("steps", "batch_size", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs", "threads",
-                 "learners"):
+    for name in ("steps", "batch_size", "update_every", "eval_every", "eval_omegas", "eval_episodes", "eval_jobs",
+                 "threads", "learners"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive")
     if args.start_steps < 0:
@@ -480,8 +483,10 @@ def train(args: argparse.Namespace) -> RunState:
 
     def checkpoint() -> None:
         nonlocal last_checkpoint
-        write_logs(out, run)
+        # The state first, then the logs: the committed logs never run ahead of a checkpoint (a run killed in
+        # between rewrites them from the checkpoint when it resumes).
         save_checkpoint(out, args, agent, buffer, rng, run, wall_s())
+        write_logs(out, run)
         last_checkpoint = time.perf_counter()
 
     def checkpoint_due(episode_wall_s: float) -> bool:
@@ -533,7 +538,8 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             # This step's update samples the buffer as it stands before the step: drawn (and, with several
             # learners, handed out) now, the other learners work on their shares while this one acts.
             prefetched: Prefetched | Transitions | None = None
-            if run.step >= args.start_steps and len(buffer) > 0:
+            updating = run.step >= args.start_steps and (run.step - args.start_steps) % args.update_every == 0
+            if updating and len(buffer) > 0:
                 if learners is not None:
                     prefetched = learners.prefetch(args.batch_size, rng, vehicles=args.batch_vehicles)
                 elif args.batch_vehicles is not None:

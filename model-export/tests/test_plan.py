@@ -72,8 +72,8 @@ def test_a_bad_plan_is_refused_with_what_is_wrong(tmp_path: Path, text: str, mes
 
 def test_the_committed_plan_is_valid() -> None:
     runs = plan.load_plan(plan.DEFAULT_PLAN)
-    assert [r.scenario for r in runs].count("paper") >= 3
-    assert all(r.steps >= 300_000 for r in runs if r.scenario == "paper")
+    # At least three seeds of the paper scenario to the paper's 300k steps (comparison runs may be shorter).
+    assert len({r.seed for r in runs if r.scenario == "paper" and r.steps >= 300_000}) >= 3
 
 
 def test_a_missing_plan_or_harness_is_named(tmp_path: Path) -> None:
@@ -134,6 +134,32 @@ def test_the_worker_carries_a_plan_across_growth_and_a_lost_directory(
     assert len(rows) == 1 and "directory is gone" in rows[0]["note"]
     assert "directory is gone" in (runs / plan.LOG_NAME).read_text()
     assert (straight / "seed3" / "episodes.csv").read_text() == (directory / "episodes.csv").read_text()
+
+
+def test_the_worker_reads_the_plan_again_before_each_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The scheduler alone (training replaced by a stand-in that marks a run finished): a run added to the plan
+    while the first one trains is run next; a plan that stops reading is logged and the last one kept."""
+    path = write_plan(tmp_path / "plan.toml", ("a", 1, 10))
+    runs = tmp_path / "runs"
+    order: list[str] = []
+
+    def finish(run: plan.PlannedRun, runs: Path, harness: Path, stream: object) -> str:
+        order.append(run.name)
+        directory = run.directory(runs)
+        (directory / "checkpoint").mkdir(parents=True)
+        (directory / "checkpoint" / "state.pt").write_bytes(b"")
+        (directory / "status.json").write_text(json.dumps({"step": run.steps}))
+        if run.name == "a":
+            write_plan(path, ("a", 1, 10), ("b", 2, 10))
+        elif run.name == "b":
+            path.write_text("[[run]\n")  # broken: the worker keeps the plan it read
+        return "finished"
+
+    monkeypatch.setattr(plan, "run_one", finish)
+    with open(tmp_path / "log", "w") as stream:
+        assert plan.run_plan(path, runs, Path("/bin/true"), stream) == {"a": "finished", "b": "finished"}
+    assert order == ["a", "b"]
+    assert "the plan no longer reads" in (tmp_path / "log").read_text()
 
 
 def test_one_worker_at_a_time(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

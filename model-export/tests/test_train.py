@@ -214,6 +214,16 @@ def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> N
     assert all(0.0 <= float(r["learn_wait_s"]) <= float(r["learn_s"]) for r in rows)
 
 
+def test_updates_every_other_step_resume_exactly(tmp_path: Path) -> None:
+    """`--update-every 2`: one update on every second step after the start steps, resumable like any run."""
+    uninterrupted = run(tmp_path / "straight", 300, "--update-every", "2")
+    rows = read_csv(tmp_path / "straight" / "training.csv")
+    assert int(rows[-1]["updates"]) == (uninterrupted.step - 100 + 1) // 2
+    run(tmp_path / "resumed", 150, "--update-every", "2")
+    run(tmp_path / "resumed", 300, "--update-every", "2", "--resume")
+    assert_same_run(tmp_path / "resumed", tmp_path / "straight")
+
+
 def test_a_run_with_minibatches_sized_by_vehicles_resumes_exactly(tmp_path: Path) -> None:
     """`--batch-vehicles` replaces `--batch-size`; the run is as reproducible and resumable as any."""
     sized = ("--batch-vehicles", "60")
