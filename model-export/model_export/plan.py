@@ -56,6 +56,8 @@ ATTEMPTS = 3
 """Training processes started for one run in one worker before it gives up on the run."""
 LOCK_NAME = "plan.lock"
 LOG_NAME = "plan.log"
+CURRENT_NAME = "plan.current"
+"""The name of the run the worker is training (written by the worker, read by `status`)."""
 PROVENANCE_COLUMNS = ("started", "from_step", "commit", "dirty", "resumed", "note")
 COLLECTED = ("training.csv", "episodes.csv", "provenance.csv", "status.json")
 # Options the plan sets itself; a run's `options` must not repeat them.
@@ -238,7 +240,11 @@ def run_plan(plan_path: Path, runs: Path, harness: Path, stream: TextIO) -> dict
         pending = [run for run in plan if run.name not in outcomes]
         if not pending:
             break
-        outcomes[pending[0].name] = run_one(pending[0], runs, harness, stream)
+        export.atomic_write_bytes(runs / CURRENT_NAME, pending[0].name.encode())
+        try:
+            outcomes[pending[0].name] = run_one(pending[0], runs, harness, stream)
+        finally:
+            (runs / CURRENT_NAME).unlink(missing_ok=True)
     log(stream, "plan done: " + ", ".join(f"{name} {outcome}" for name, outcome in outcomes.items()))
     return outcomes
 
@@ -337,14 +343,28 @@ def stop_worker(runs: Path, timeout_s: float = 60.0) -> int:
 # ----- status and collect ------------------------------------------------------------------------------------
 
 
-def run_report(run: PlannedRun, runs: Path, running: bool) -> dict[str, Any]:
+def current_run(runs: Path) -> str | None:
+    """The run a live worker is training, if any."""
+    if worker_pid(runs) is None:
+        return None
+    try:
+        return (runs / CURRENT_NAME).read_text().strip() or None
+    except FileNotFoundError:
+        return None
+
+
+def run_report(run: PlannedRun, runs: Path, running: bool, current: str | None = None) -> dict[str, Any]:
     directory = run.directory(runs)
     status = read_status(directory)
     step = int(status["step"]) if status else 0
     if status is not None and step >= run.steps and has_checkpoint(directory):
         state = "finished"
-    elif running and directory.exists():
-        state = "running or queued"
+    elif running and current is None:
+        state = "running or queued"  # a worker that does not say which run it trains
+    elif running and run.name == current:
+        state = "training"
+    elif running:
+        state = "queued"
     elif status is not None:
         state = "checkpointed" if has_checkpoint(directory) else "checkpoint missing"
     else:
@@ -358,7 +378,8 @@ def run_report(run: PlannedRun, runs: Path, running: bool) -> dict[str, Any]:
 
 def print_status(plan: list[PlannedRun], runs: Path, as_json: bool) -> int:
     pid = worker_pid(runs)
-    reports = [run_report(run, runs, pid is not None) for run in plan]
+    current = current_run(runs)
+    reports = [run_report(run, runs, pid is not None, current) for run in plan]
     if as_json:
         print(json.dumps({"runs_dir": str(runs), "worker_pid": pid, "runs": reports}, indent=2))
         return 0

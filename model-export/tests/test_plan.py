@@ -145,6 +145,7 @@ def test_the_worker_reads_the_plan_again_before_each_run(tmp_path: Path, monkeyp
 
     def finish(run: plan.PlannedRun, runs: Path, harness: Path, stream: object) -> str:
         order.append(run.name)
+        assert (runs / plan.CURRENT_NAME).read_text() == run.name
         directory = run.directory(runs)
         (directory / "checkpoint").mkdir(parents=True)
         (directory / "checkpoint" / "state.pt").write_bytes(b"")
@@ -159,6 +160,7 @@ def test_the_worker_reads_the_plan_again_before_each_run(tmp_path: Path, monkeyp
     with open(tmp_path / "log", "w") as stream:
         assert plan.run_plan(path, runs, Path("/bin/true"), stream) == {"a": "finished", "b": "finished"}
     assert order == ["a", "b"]
+    assert not (runs / plan.CURRENT_NAME).exists()
     assert "the plan no longer reads" in (tmp_path / "log").read_text()
 
 
@@ -178,7 +180,7 @@ def test_one_worker_at_a_time(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 @needs_harness
-def test_a_background_worker_is_started_and_stopped(tmp_path: Path) -> None:
+def test_a_background_worker_is_started_and_stopped(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`resume` returns at once with the worker in its own session; `stop` ends it and its training, and the
     run resumes later from its checkpoint."""
     runs = tmp_path / "runs"
@@ -193,6 +195,9 @@ def test_a_background_worker_is_started_and_stopped(tmp_path: Path) -> None:
         time.sleep(0.5)
     pid = plan.worker_pid(runs)
     assert pid is not None and pid > 0
+    capsys.readouterr()
+    assert plan.main(["status", "--plan", str(path), "--runs", str(runs), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["runs"][0]["state"] == "training"
     assert plan.main(["stop", "--runs", str(runs)]) == 0
     assert plan.worker_pid(runs) is None
     assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
