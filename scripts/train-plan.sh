@@ -12,5 +12,10 @@ if [ $# -gt 0 ]; then
   exec .venv/bin/python -m model_export.plan "$@"
 fi
 scripts/setup.sh
+# The training harness is built beside the runs, outside the work tree: a new session's checkout then reuses the
+# compiled dependencies (only the workspace's own crates are rebuilt) and the worker's binary is not inside a
+# tree that the next checkout replaces.
+runs=${RSU_RUNS:-$HOME/rsu-runs}
+export CARGO_TARGET_DIR="$runs/cargo-target"
 cargo build --release -p sim-harness --features libsumo
-exec .venv/bin/python -m model_export.plan resume --harness target/release/sim-harness
+exec .venv/bin/python -m model_export.plan resume --harness "$CARGO_TARGET_DIR/release/sim-harness"
