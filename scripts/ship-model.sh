@@ -9,12 +9,12 @@
 #
 # Stop the training worker first (scripts/train-plan.sh stop) so that the sweeps do not share the cores with it,
 # and resume it after (scripts/train-plan.sh). Needs the release harness with libsumo
-# (cargo build --release -p sim-harness --features libsumo).
+# (cargo build --release -p sim-harness --features libsumo, or $SIM_HARNESS naming one).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 run=${1:?usage: scripts/ship-model.sh RUN_DIR}
 [ -f "$run/status.json" ] || { echo "ship-model: $run is not a training run directory (no status.json)" >&2; exit 1; }
-harness=target/release/sim-harness
+harness=${SIM_HARNESS:-target/release/sim-harness}
 py=.venv/bin/python
 
 echo "== choose the checkpoint on validation traffic (model_export.select_checkpoint)"
@@ -53,4 +53,15 @@ $harness check --report sim-harness/figures/report.json --write-metrics onnx/met
 
 echo "== the claims on test traffic (model_export.claims: 1200, 1800, 2400 veh/h; seeds 2001-2003)"
 $py -m model_export.claims --model onnx/pareto.onnx --harness "$harness" --out results/claims
-echo "shipped step $step of $run; claims in results/claims/claims.md"
+echo "== the operator's rule on test traffic: the fairest Pareto policy with a CO2 rate at most the sweep's upper"
+echo "   quartile and a speed at least its lower quartile (1200 veh/h, seed 2001, shield on)"
+report=results/claims/demand1200/seed2001/shield-on/report.json
+read -r cap floor < <($py - "$report" <<'EOF'
+import json, statistics, sys
+records = json.load(open(sys.argv[1]))["records"]
+print(f"{statistics.quantiles([r['mean_petrol_co2_g_s'] for r in records], n=4)[2]:.3f}",
+      f"{statistics.quantiles([r['mean_speed_mps'] for r in records], n=4)[0]:.3f}")
+EOF
+)
+$harness select --report "$report" --max-co2 "$cap" --min-speed "$floor" | tee results/claims/select.txt
+echo "shipped step $step of $run; claims in results/claims/claims.md, the select example in results/claims/select.txt"
