@@ -198,11 +198,21 @@ fn model_label(model: &Path) -> Result<String, String> {
     Ok(format!("{} (sha256 {hex}…)", model.display()))
 }
 
-/// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name.
-fn load_policy(model: &Path, backend: Backend) -> Result<LoadedPolicy, String> {
+/// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name; says on
+/// stderr when the model is untrained or was trained on another scenario than `scenario` (when one runs).
+fn load_policy(model: &Path, backend: Backend, scenario: Option<ScenarioName>) -> Result<LoadedPolicy, String> {
     let named = |e: OnnxError| format!("{}: {e}", model.display());
     // The contract (parameter and declared input shapes) is checked alike for both backends.
     let file = sim_harness::model_file::check_contract(model)?;
+    if let Some(scenario) = scenario {
+        let name = match scenario {
+            ScenarioName::Paper => "paper",
+            ScenarioName::Reference => "reference",
+        };
+        for warning in sim_harness::model_file::provenance_warnings(&file.metadata, name) {
+            eprintln!("sim-harness: warning: {}: {warning}", model.display());
+        }
+    }
     Ok(match backend {
         Backend::Native => LoadedPolicy::Native(file.weights().map_err(named)?),
         Backend::Tract => LoadedPolicy::Tract {
@@ -489,7 +499,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 gui: sim.gui,
                 coupling: sim.coupling(),
             };
-            let policy = load_policy(&sim.model, sim.backend)?;
+            let policy = load_policy(&sim.model, sim.backend, Some(sim.scenario))?;
             let result = closed_loop::run(&config, policy.instance()?)
                 .map_err(|e| format!("run at ω {omega} (seed {}, {} veh/h): {e}", sim.seed, sim.demand))?;
             let demand = (sim.scenario == ScenarioName::Paper).then_some(sim.demand);
@@ -523,7 +533,7 @@ fn run(cli: Cli) -> Result<(), String> {
             let map = IntersectionMap::paper();
             let graph = scenes::scene_graph(&map, &scene_value).map_err(|e| format!("{}: {e}", scene.display()))?;
             let mut proposed = [0.0f32; N_MAX];
-            let loaded = load_policy(&model, backend)?;
+            let loaded = load_policy(&model, backend, None)?;
             let mut policy = loaded.instance()?;
             policy.infer(&graph, &mut proposed)?;
             let bounds = Policy::<N_MAX, E_MAX>::bounds(&policy);
@@ -596,7 +606,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 gui: sim.gui,
                 coupling: sim.coupling(),
             };
-            let policy = load_policy(&sim.model, sim.backend)?;
+            let policy = load_policy(&sim.model, sim.backend, Some(sim.scenario))?;
             let report = eval::run_eval(&config, || policy.instance())?;
             for plot in eval::write_plots(&out, &report, &baselines)? {
                 eprintln!("wrote {}", plot.display());

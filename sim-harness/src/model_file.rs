@@ -7,6 +7,7 @@
 //! the declared input shapes (it pins them to the contract's). [`check_contract`] adds both, so a
 //! wrong-shaped file is refused with what is wrong, whichever backend runs it.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use rsu_runtime::graph::N_MAX;
@@ -109,9 +110,49 @@ pub fn check_contract(path: &Path) -> Result<OnnxFile, String> {
     Ok(file)
 }
 
+/// The `rsu.source` value of a model that was never trained (`model_export.contract.SOURCE_SEEDED_INIT`).
+pub const SOURCE_SEEDED_INIT: &str = "seeded-init";
+
+/// What a person running `scenario` with a model of this metadata should be told: an untrained model
+/// (`rsu.source = seeded-init`), or a model trained on another scenario (`rsu.train.scenario`). Empty when
+/// neither holds.
+pub fn provenance_warnings(metadata: &BTreeMap<String, String>, scenario: &str) -> Vec<String> {
+    let mut warnings = Vec::new();
+    if metadata.get("rsu.source").map(String::as_str) == Some(SOURCE_SEEDED_INIT) {
+        warnings.push(format!(
+            "the model is an untrained, seeded initialisation (rsu.source = {SOURCE_SEEDED_INIT}): its advice is \
+             not a learned policy"
+        ));
+    }
+    if let Some(trained) = metadata.get("rsu.train.scenario").filter(|t| t.as_str() != scenario) {
+        warnings.push(format!("the model was trained on the {trained} scenario; this runs the {scenario} scenario"));
+    }
+    warnings
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_untrained_or_foreign_model_is_named() {
+        let meta = |pairs: &[(&str, &str)]| -> BTreeMap<String, String> {
+            pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()
+        };
+        let untrained = provenance_warnings(&meta(&[("rsu.source", "seeded-init")]), "paper");
+        assert_eq!(untrained.len(), 1);
+        assert!(untrained[0].contains("untrained"), "{untrained:?}");
+        let trained = meta(&[("rsu.source", "train:paper:seed1:step5000"), ("rsu.train.scenario", "paper")]);
+        assert!(provenance_warnings(&trained, "paper").is_empty());
+        let foreign = provenance_warnings(&trained, "reference");
+        assert_eq!(foreign, ["the model was trained on the paper scenario; this runs the reference scenario"]);
+        // An in-training export names no scenario key: nothing to say.
+        assert!(provenance_warnings(&meta(&[("rsu.source", "train:paper:seed1:step0")]), "reference").is_empty());
+        // The shipped file's own metadata is read the same way.
+        let shipped = check_contract(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/pareto.onnx")).unwrap();
+        let untrained_shipped = shipped.metadata.get("rsu.source").map(String::as_str) == Some(SOURCE_SEEDED_INIT);
+        assert_eq!(!provenance_warnings(&shipped.metadata, "paper").is_empty(), untrained_shipped);
+    }
 
     #[test]
     fn the_shipped_model_follows_the_contract() {

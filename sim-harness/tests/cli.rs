@@ -146,3 +146,17 @@ fn wrong_shaped_models_are_refused_before_sumo_starts() {
         }
     }
 }
+
+#[test]
+fn an_untrained_model_is_said_to_be_one() {
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../onnx/pareto.onnx");
+    let out = std::env::temp_dir().join(format!("rsu-cli-untrained-{}", std::process::id()));
+    let (code, text) = harness(&["run", "--model", model, "--duration", "2", "--out", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{text}");
+    let untrained = text.contains("untrained, seeded initialisation");
+    // The warning follows the shipped model's metadata: present exactly while it is the seeded initialisation.
+    let bytes = std::fs::read(model).unwrap();
+    let seeded = bytes.windows(b"seeded-init".len()).any(|w| w == b"seeded-init");
+    assert_eq!(untrained, seeded, "{text}");
+    let _ = std::fs::remove_dir_all(out);
+}
