@@ -373,7 +373,24 @@ def run_report(run: PlannedRun, runs: Path, running: bool, current: str | None =
                               "step": step, "state": state, "directory": str(directory)}
     if status:
         report.update(wall_s=status.get("wall_s"), best=status.get("best"), last_eval=status.get("last_eval"))
+    rate = recent_rate(directory)
+    report["steps_per_s"] = rate
+    report["eta_s"] = (run.steps - step) / rate if rate and state != "finished" else None
     return report
+
+
+def recent_rate(directory: Path) -> float | None:
+    """Steps per wall-clock second between the run's last two evaluations (`training.csv`), or None."""
+    try:
+        with open(directory / "training.csv", newline="") as file:
+            rows = list(csv.DictReader(file))
+    except FileNotFoundError:
+        return None
+    if len(rows) < 2:
+        return None
+    steps = int(rows[-1]["step"]) - int(rows[-2]["step"])
+    seconds = float(rows[-1]["wall_s"]) - float(rows[-2]["wall_s"])
+    return steps / seconds if steps > 0 and seconds > 0 else None
 
 
 def print_status(plan: list[PlannedRun], runs: Path, as_json: bool) -> int:
@@ -391,7 +408,9 @@ def print_status(plan: list[PlannedRun], runs: Path, as_json: bool) -> int:
             line += (f"; last eval step {last['step']}: hv {float(last['hypervolume']):.3f}, "
                      f"collisions {last['collisions']}")
         if r.get("wall_s"):
-            line += f"; {float(r['wall_s']) / 3600:.2f} h"
+            line += f"; {float(r['wall_s']) / 3600:.2f} h so far"
+        if r["eta_s"] is not None:
+            line += f"; ~{r['eta_s'] / 3600:.1f} h to go at {r['steps_per_s']:.0f} steps/s"
         print(line)
     return 0
 

@@ -120,6 +120,7 @@ def test_the_worker_carries_a_plan_across_growth_and_a_lost_directory(
     report = json.loads(capsys.readouterr().out)
     assert report["worker_pid"] is None
     assert [(r["name"], r["state"]) for r in report["runs"]] == [("short/seed3", "finished")]
+    assert report["runs"][0]["steps_per_s"] > 0 and report["runs"][0]["eta_s"] is None
 
     # The logs go into the repository's folder; checkpoints and replay buffers do not.
     into = tmp_path / "collected"
