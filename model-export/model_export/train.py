@@ -597,9 +597,10 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
                 last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
                              f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
                 waiting = f" of which waiting for learners {wait_ms:.1f} ms" if learners is not None else ""
-                print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s (per step: act {act_ms:.1f} ms, "
-                      f"env {env_ms:.1f} ms, learn {learn_ms:.1f} ms{waiting}), episodes {run.episodes}, "
-                      f"buffer {len(buffer)}; {last_text}", file=sys.stderr)
+                eta_h = max(args.steps - run.step, 0) / rate / 3600 if rate > 0 else math.inf
+                print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s, ~{eta_h:.1f} h to go at this rate "
+                      f"(per step: act {act_ms:.1f} ms, env {env_ms:.1f} ms, learn {learn_ms:.1f} ms{waiting}), "
+                      f"episodes {run.episodes}, buffer {len(buffer)}; {last_text}", file=sys.stderr)
                 last_progress, steps_at_progress = now, run.step
                 phases[:] = 0.0
 

@@ -104,7 +104,7 @@ struct SimArgs {
     #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
     scenario: ScenarioName,
     /// Simulated seconds per run (paper scenario).
-    #[arg(long, default_value_t = 300.0)]
+    #[arg(long, default_value_t = 300.0, allow_negative_numbers = true)]
     duration: f64,
     /// Total demand of the paper scenario, veh/h (Poisson, split equally over the 12 movements).
     #[arg(
@@ -385,7 +385,7 @@ enum Command {
         #[arg(long, value_enum, default_value_t = ScenarioName::Paper)]
         scenario: ScenarioName,
         /// Simulated seconds.
-        #[arg(long, default_value_t = 600.0)]
+        #[arg(long, default_value_t = 600.0, allow_negative_numbers = true)]
         duration: f64,
         /// Total demand of the paper scenario, veh/h (Poisson, split equally over the 12 movements), as for
         /// `run` and `eval`.

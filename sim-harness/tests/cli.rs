@@ -38,6 +38,9 @@ fn out_of_range_arguments_are_refused() {
     for (args, needle) in [
         (vec!["run", "--omega", "1.5"], "--omega"),
         (vec!["run", "--duration=-3"], "--duration must be"),
+        (vec!["run", "--duration", "-5"], "--duration must be"),
+        (vec!["eval", "--duration", "-5"], "--duration must be"),
+        (vec!["baselines", "--duration", "-5"], "--duration must be"),
         (vec!["run", "--backend", "gpu"], "gpu"),
         (vec!["eval", "--omegas", "0"], "at least one ω"),
         (vec!["run", "--demand", "0"], "--demand must be a positive number"),
