@@ -280,7 +280,7 @@ class ParallelLearners:
         whatever is stored in between; the mirrors store it after)."""
         if self._pending is not None:
             raise RuntimeError("prefetch called again before the previous minibatch's update was completed")
-        slots = self.replay.draw(batch_size, rng) if vehicles is None else self.replay.draw_by_vehicles(vehicles, rng)
+        slots = self.replay.draw_minibatch(batch_size, rng, vehicles)
         batch_size = len(slots)
         if batch_size < self.learners:
             raise ValueError(f"minibatch of {batch_size} graphs is smaller than the number of learners "

@@ -295,15 +295,14 @@ def work(plan_path: Path, runs: Path, harness: Path) -> int:
 
 
 def resolve_harness(harness: Path | None) -> Path:
-    """As `train`'s rule, but relative to the repository and made absolute: the worker outlives the shell."""
-    if harness is None:
-        configured = os.environ.get("SIM_HARNESS")
-        harness = Path(configured) if configured else REPO_ROOT / "target" / "release" / "sim-harness"
-    harness = harness.expanduser().resolve()
-    if not harness.is_file():
-        raise PlanError(f"sim-harness binary not found at {harness} (cargo build --release -p sim-harness "
-                        f"--features libsumo, or pass --harness)")
-    return harness
+    """`train`'s rule, with its default release build under this repository and the result made absolute: the
+    worker outlives the shell and its working directory."""
+    if harness is None and "SIM_HARNESS" not in os.environ:
+        harness = REPO_ROOT / "target" / "release" / "sim-harness"
+    try:
+        return train.resolve_harness(harness.expanduser() if harness else None).resolve()
+    except train.TrainError as error:
+        raise PlanError(f"{error}; the plan's runs use libsumo: --features libsumo") from None
 
 
 def start_worker(plan_path: Path, runs: Path, harness: Path) -> int:

@@ -160,6 +160,11 @@ class ReplayBuffer:
         reached = np.cumsum(self._vehicles[candidates]) >= vehicles
         return candidates[: int(np.argmax(reached)) + 1]
 
+    def draw_minibatch(self, batch_size: int, rng: np.random.Generator, vehicles: int | None = None) -> np.ndarray:
+        """The slots of one update's minibatch: `draw(batch_size)` graphs, or `draw_by_vehicles(vehicles)` when a
+        vehicle count is given (the trainer's `--batch-size` / `--batch-vehicles`)."""
+        return self.draw(batch_size, rng) if vehicles is None else self.draw_by_vehicles(vehicles, rng)
+
     def batch(self, indices: Sequence[int] | np.ndarray) -> Batch:
         """The transitions at the given slots, packed (also used by tests to build a fixed batch)."""
         return self.gather(indices).to_batch()

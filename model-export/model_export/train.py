@@ -1,7 +1,8 @@
 """Train the ω-conditioned actor with TD3 in real SUMO, through `sim-harness serve --stdio`.
 
     python -m model_export.train --scenario paper|reference --steps 300000 --seed S [--out DIR] [--resume]
-        [--checkpoint-every-s 600] [--harness PATH] [--start-steps 25000] [--batch-size 256] [--eval-every 5000]
+        [--checkpoint-every-s 600] [--harness PATH] [--start-steps 25000] [--batch-size 256 | --batch-vehicles V]
+        [--update-every 1] [--eval-every 5000]
         [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
         [--episode-duration 0] [--shield off|on] [--threads 1] [--learners 1] [--eval-sumo traci|libsumo]
         [--env-sumo traci|libsumo]
@@ -12,7 +13,8 @@ The loop, top to bottom:
   (seed, episode index) and is logged (`episodes.csv`), so every SUMO run can be repeated;
 - the first `--start-steps` steps act uniformly at random, later ones with π(s) + N(0, 0.5²), clipped;
 - every transition with at least one vehicle goes to the replay buffer with its ω; after the start steps, one
-  TD3 update per environment step (or every `--update-every`-th step) (with `--learners 2` shared by two processes, `learners.py`), on a minibatch
+  TD3 update per environment step, or per `--update-every` steps (with `--learners 2` shared by two processes,
+  `learners.py`), on a minibatch of `--batch-size` graphs, or of the fewest graphs holding `--batch-vehicles`,
   drawn from the buffer as it stood when the step began: the step's own transition can be drawn from the next
   update on, and the other learners work on their shares while this process acts and steps the environment;
 - evaluation at step 0 and at the end of the first episode after each multiple of `--eval-every`: the actor is
@@ -540,12 +542,9 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             prefetched: Prefetched | Transitions | None = None
             updating = run.step >= args.start_steps and (run.step - args.start_steps) % args.update_every == 0
             if updating and len(buffer) > 0:
-                if learners is not None:
-                    prefetched = learners.prefetch(args.batch_size, rng, vehicles=args.batch_vehicles)
-                elif args.batch_vehicles is not None:
-                    prefetched = buffer.gather(buffer.draw_by_vehicles(args.batch_vehicles, rng))
-                else:
-                    prefetched = buffer.gather(buffer.draw(args.batch_size, rng))
+                prefetched = (learners.prefetch(args.batch_size, rng, vehicles=args.batch_vehicles)
+                              if learners is not None
+                              else buffer.gather(buffer.draw_minibatch(args.batch_size, rng, args.batch_vehicles)))
             started = time.perf_counter()
             if run.step < args.start_steps:
                 actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
