@@ -5,9 +5,10 @@
 
 The rule (`RULE`), written down before any test evaluation and applied as written:
 
-1. Candidates: the `--candidates` in-training evaluations of the run with the highest hypervolume (ties: fewer
-   collisions, then the later step), and the run's last evaluation; each is the ONNX file that evaluation
-   exported (`DIR/evals/step<N>/actor.onnx`).
+1. Candidates: among the in-training evaluations of a learned actor (at least one update done: those of the
+   start steps all evaluate the untrained initialisation), the `--candidates` with the highest hypervolume
+   (ties: fewer collisions, then the later step), and the run's last evaluation; each is the ONNX file that
+   evaluation exported (`DIR/evals/step<N>/actor.onnx`).
 2. Each candidate runs `sim-harness eval` on the run's scenario at every validation seed: `--omegas` ω ×
    `--duration` s, the shield on (as the RSU ships), the native runtime. Validation seeds are used neither in
    training (the run's episode seeds are read from its `episodes.csv` and must not contain them; nor the
@@ -40,7 +41,8 @@ VALIDATION_SEEDS = (101, 102, 103)
 TEST_SEEDS = (2001, 2002, 2003)
 """The test sweep's seeds: never used to choose anything."""
 RULE = ("highest mean validation hypervolume (shield on) over the validation seeds among the top in-training "
-        "evaluations by hypervolume and the last one; ties: fewer validation collisions, then the later step")
+        "evaluations by hypervolume of a learned actor (updates > 0) and the last one; ties: fewer validation "
+        "collisions, then the later step")
 
 
 class SelectError(RuntimeError):
@@ -93,7 +95,10 @@ def candidates(run: Path, count: int) -> list[Candidate]:
         model = run / "evals" / f"step{step:07d}" / "actor.onnx"
         return Candidate(step, model, float(row["hypervolume"]), int(row["collisions"]))
 
-    every = [of(row) for row in rows]
+    learned = [of(row) for row in rows if int(row["updates"] or 0) > 0]
+    if not learned:
+        raise SelectError(f"{run / 'training.csv'} has no evaluation of a learned actor (no update done yet)")
+    every = learned
     ranked = sorted(every, key=lambda c: (-c.training_hypervolume, c.training_collisions, -c.step))
     chosen = {c.step: c for c in ranked[:count]}
     chosen.setdefault(every[-1].step, every[-1])

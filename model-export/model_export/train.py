@@ -19,7 +19,8 @@ The loop, top to bottom:
   update on, and the other learners work on their shares while this process acts and steps the environment;
 - evaluation at step 0 and at the end of the first episode after each multiple of `--eval-every`: the actor is
   exported to ONNX (the export's own trace and checks) and evaluated by `sim-harness eval` over an ω sweep with
-  the shield off, i.e. by the RSU's own runtime, exactly as a shipped model would be;
+  the shield as in training (`--shield`, off by default: the policy's own collisions count), i.e. by the RSU's
+  own runtime, exactly as a shipped model would be;
 - the best evaluation by the reference's rule (fewest collisions, then more Pareto points, then higher
   hypervolume) is kept as `best.onnx` and `best_actor.pt`;
 - every evaluation ends with a checkpoint (networks, optimizers, generators, counters, replay buffer, logs), and
@@ -168,7 +169,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                              "an equal split, which measured fastest on 2 cores (the other learner stores "
                              "every transition into its replay mirror)")
     parser.add_argument("--shield", choices=("on", "off"), default="off",
-                        help="safety shield while training (off: the policy learns from its own collisions)")
+                        help="safety shield while training and in its evaluations (off: the policy learns from its own "
+                             "collisions; on: it learns what the RSU ships, the shield filtering its proposals)")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = default_run_dir(args.scenario, args.seed)
@@ -273,7 +275,7 @@ def evaluate(agent: TD3, step: int, args: argparse.Namespace, harness: Path) -> 
     model_path = eval_dir / "actor.onnx"
     export_actor(agent.actor, model_path, f"train:{args.scenario}:seed{args.seed}:step{step}", args.seed)
     command = [str(harness), "eval", "--model", str(model_path), "--scenario", args.scenario,
-               "--omegas", str(args.eval_omegas), "--seed", str(EVAL_SEED), "--shield", "off",
+               "--omegas", str(args.eval_omegas), "--seed", str(EVAL_SEED), "--shield", args.shield,
                "--jobs", str(args.eval_jobs), "--sumo", args.eval_sumo, "--out", str(eval_dir)]
     if args.scenario == "reference":
         command += ["--episodes", str(args.eval_episodes)]

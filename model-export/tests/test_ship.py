@@ -41,8 +41,10 @@ def test_the_rule_picks_the_best_validation_hypervolume_among_the_candidates(pap
                                    "--seeds", "101", "102", "--duration", "10", "--omegas", "3", "--sumo", "traci"]) == 0
     document = json.loads((out / "selection.json").read_text())
     steps = [c["step"] for c in document["candidates"]]
-    best_training = max(rows, key=lambda r: (float(r["hypervolume"]), -int(r["collisions"]), int(r["step"])))
-    # The top in-training evaluation and the last one; each validated on both seeds.
+    learned = [r for r in rows if int(r["updates"]) > 0]
+    assert learned and int(rows[0]["updates"]) == 0
+    best_training = max(learned, key=lambda r: (float(r["hypervolume"]), -int(r["collisions"]), int(r["step"])))
+    # The top in-training evaluation of a learned actor and the last one; each validated on both seeds.
     assert set(steps) == {int(best_training["step"]), int(rows[-1]["step"])}
     assert all(len(c["hypervolumes"]) == 2 for c in document["candidates"])
     chosen = max(document["candidates"],
@@ -52,6 +54,13 @@ def test_the_rule_picks_the_best_validation_hypervolume_among_the_candidates(pap
         paper_run / "evals" / f"step{chosen['step']:07d}" / "actor.onnx").read_bytes()
     report = json.loads((out / f"step{chosen['step']:07d}" / "seed101" / "report.json").read_text())
     assert report["config"]["seed"] == 101 and report["config"]["shield"] is True
+
+
+def test_evaluations_of_the_untrained_actor_are_never_candidates(tmp_path: Path) -> None:
+    (tmp_path / "training.csv").write_text(
+        "step,hypervolume,collisions,updates\n0,688.2,25,0\n5809,688.2,25,0\n")
+    with pytest.raises(select_checkpoint.SelectError, match="no evaluation of a learned actor"):
+        select_checkpoint.candidates(tmp_path, 10)
 
 
 @pytest.mark.parametrize(("seeds", "message"), [

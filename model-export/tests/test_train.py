@@ -106,6 +106,19 @@ def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, t
                         "--golden-scenes", str(tmp_path / "none.json")]) == 0
 
 
+def evaluated_with_shield(run_dir: Path) -> set[bool]:
+    return {json.loads(path.read_text())["config"]["shield"] for path in run_dir.glob("evals/step*/report.json")}
+
+
+def test_evaluations_use_the_runs_shield_setting(straight: Path, tmp_path: Path) -> None:
+    assert evaluated_with_shield(straight) == {False}  # the default: the policy's own collisions count
+    shielded = tmp_path / "shielded"
+    run(shielded, 150, "--shield", "on")
+    assert evaluated_with_shield(shielded) == {True}
+    assert all(int(e["collisions"]) == 0 for e in read_csv(shielded / "episodes.csv"))
+    assert all(int(r["collisions"]) == 0 for r in read_csv(shielded / "training.csv"))
+
+
 def assert_same_run(a: Path, b: Path) -> None:
     """Same actor bits, same episodes, same evaluations (but their timings)."""
     actor_a = torch.load(a / "actor.pt", weights_only=True)
