@@ -9,6 +9,13 @@
 //!   right angle and grows fast for shallow crossings, so the radius grows by the difference; or
 //! - **headway:** a follower would come closer than `min_gap` to its leader's rear on a shared lane.
 //!
+//! The pairs to check come from the graph's edges (same lane; merging before the leader has merged), except
+//! that every pair on crossing paths is checked from the map: the graph's crossing edge ends once a rear is
+//! past the centre-line point, but the zone, and the body, reach `radius` further (measured in SUMO: a
+//! left-turner standing with its rear 1.3 m past the point of a 62° crossing, no longer linked to the
+//! crossing left-turner waiting at the stop line, which was let start into its tail). A pair of which one is
+//! out of the zone constrains nothing, so the pairs the graph lacks only count while a body is still in it.
+//!
 //! The shield corrects rather than only vetoes. Vehicles are decided one at a time, the one furthest along
 //! its path first (inside the junction before those still approaching it): each gets the policy's proposal
 //! if that is safe, else the safe alternative closest to it (its reserve, hold speed, brake at
@@ -70,6 +77,18 @@ const GRACE_STEPS: usize = 15;
 const CONTINUATION_TOLERANCE_M: f32 = 2.0;
 /// Below this speed a vehicle gaining speed in the box is still crawling, m/s (see `stalls_in_the_box`).
 const CRAWL_MPS: f32 = 1.0;
+
+/// Whether the paths of `a` and `b` cross (rather than merge or share an approach): such a pair is checked
+/// against its conflict zone for as long as the zone is ahead of or under either of them, whether or not the
+/// graph still links the two. The graph's crossing edge ends once a rear has passed the centre-line point
+/// (`graph::relation_kind`), while a body of width `W` still overlaps the other lane for `zone_radius_m` past
+/// it: measured in SUMO, a left-turner standing with its rear 1.3 m past the point of a 62° crossing was no
+/// longer linked to the crossing left-turner behind it, which the shield then let start into its tail.
+/// Merges keep the graph's rule: once the leader's rear is on the exit lane the two share a lane and the
+/// headway check takes over.
+fn crosses(map: &IntersectionMap, a: &Vehicle, b: &Vehicle) -> bool {
+    map.conflict_point(a.path, b.path).is_some_and(|p| p.kind == ConflictKind::Crossing)
+}
 
 /// Shield parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -455,18 +474,33 @@ impl<const N: usize> Shield<N> {
         deferred: &mut [bool; N],
         verdicts: &mut [Verdict; N],
     ) {
-        for _ in 0..=graph.nodes().len() {
-            let mut changed = false;
-            for e in graph.edges() {
-                let (src, dst) = (e.source as usize, e.target as usize);
+        let nodes = graph.nodes();
+        let n = nodes.len();
+        // Every pair of crossing paths from the map (see `crosses`), then the graph's merge and same-lane edges.
+        let crossing_pairs = || {
+            (0..n)
+                .flat_map(move |a| (a + 1..n).map(move |b| (a, b)))
+                .filter(move |&(a, b)| crosses(map, &nodes[a].vehicle, &nodes[b].vehicle))
+                .map(|(a, b)| (a, b, RelationKind::Crossing))
+        };
+        let merge_and_lane_edges = || {
+            graph
+                .edges()
+                .iter()
+                .map(|e| (e.source as usize, e.target as usize, e.relation.kind()))
                 // Crossing edges come in both directions; check each pair once.
-                if e.relation.kind() == RelationKind::Crossing && src > dst {
-                    continue;
-                }
+                .filter(move |&(src, dst, kind)| {
+                    kind == RelationKind::SameLane
+                        || (src < dst && !crosses(map, &nodes[src].vehicle, &nodes[dst].vehicle))
+                })
+        };
+        for _ in 0..=n {
+            let mut changed = false;
+            for (src, dst, kind) in crossing_pairs().chain(merge_and_lane_edges()) {
                 if stage[src] != Stage::Advised && stage[dst] != Stage::Advised {
                     continue;
                 }
-                let violation = match e.relation.kind() {
+                let violation = match kind {
                     RelationKind::Crossing => self.crossing_violation(
                         map,
                         graph,
@@ -511,28 +545,33 @@ impl<const N: usize> Shield<N> {
         stage: &[Stage; N],
     ) -> Option<usize> {
         let own: Motion<'_> = (trajectory, trajectory);
-        graph
-            .edges()
-            .iter()
-            .filter_map(|e| {
-                let (src, dst) = (e.source as usize, e.target as usize);
-                match e.relation.kind() {
-                    // Both directions are in the graph: the one into this slot suffices.
-                    RelationKind::Crossing if dst == slot => {
-                        self.crossing_violation(map, graph, (slot, own), (src, p.motion(src, stage[src])))
-                    }
-                    RelationKind::SameLane if dst == slot => {
-                        self.headway_violation(map, graph, (src, p.motion(src, stage[src])), slot, trajectory)
-                    }
-                    // A follower that plans locally keeps its own gap (the vehicle's planner follows its leader).
-                    RelationKind::SameLane if src == slot && stage[dst] != Stage::Local => {
-                        let (follower, _) = p.motion(dst, stage[dst]);
-                        self.headway_violation(map, graph, (slot, own), dst, follower)
-                    }
-                    _ => None,
+        let nodes = graph.nodes();
+        // Crossings from the map, whatever the graph says (see `crosses`).
+        let crossings = (0..nodes.len())
+            .filter(|&other| other != slot && crosses(map, &nodes[slot].vehicle, &nodes[other].vehicle))
+            .filter_map(|other| {
+                self.crossing_violation(map, graph, (slot, own), (other, p.motion(other, stage[other])))
+            });
+        let edges = graph.edges().iter().filter_map(|e| {
+            let (src, dst) = (e.source as usize, e.target as usize);
+            match e.relation.kind() {
+                // Merges until the leader has merged (then the same-lane edge). Both directions are in the
+                // graph: the one into this slot suffices.
+                RelationKind::Crossing if dst == slot && !crosses(map, &nodes[src].vehicle, &nodes[dst].vehicle) => {
+                    self.crossing_violation(map, graph, (slot, own), (src, p.motion(src, stage[src])))
                 }
-            })
-            .min()
+                RelationKind::SameLane if dst == slot => {
+                    self.headway_violation(map, graph, (src, p.motion(src, stage[src])), slot, trajectory)
+                }
+                // A follower that plans locally keeps its own gap (the vehicle's planner follows its leader).
+                RelationKind::SameLane if src == slot && stage[dst] != Stage::Local => {
+                    let (follower, _) = p.motion(dst, stage[dst]);
+                    self.headway_violation(map, graph, (slot, own), dst, follower)
+                }
+                _ => None,
+            }
+        });
+        crossings.chain(edges).min()
     }
 
     /// Half-extent of the zone around a conflict point along either path, m.
@@ -979,6 +1018,59 @@ mod tests {
             })
             .unwrap();
         assert!(ran.get() > 50, "only {} scenes started safely", ran.get());
+    }
+
+    /// The collision measured in SUMO with the shield on (seed 102, ω = 0): a north → east left-turner stands
+    /// with its front 0.37 m out on the exit lane, its way out blocked by a vehicle standing further down
+    /// that lane; its rear is past the centre-line point where it crossed the east → south left turn, so the
+    /// graph no longer links the two, but its body is still in that zone. The east → south left-turner,
+    /// standing just past its stop line, is told by the policy to go: it must wait, whatever the graph says.
+    #[test]
+    fn a_rear_past_the_crossing_point_still_blocks_the_zone() {
+        let map = IntersectionMap::paper();
+        let sh = shield();
+        let (standing_path, starting_path, blocker_path) = (8, 5, 10);
+        let point = *map.conflict_point(standing_path, starting_path).unwrap();
+        assert_eq!(point.kind, ConflictKind::Crossing);
+        let (s_standing, s_starting) = map.conflict(standing_path, starting_path).unwrap();
+        let (standing_exit, blocker_exit) =
+            (map.path(standing_path).unwrap().exit_m, map.path(blocker_path).unwrap().exit_m);
+        assert_eq!(map.path(standing_path).unwrap().exit, map.path(blocker_path).unwrap().exit);
+        let vs = [
+            vehicle(1, standing_path, standing_exit + 0.37, 0.0),
+            vehicle(2, starting_path, map.path(starting_path).unwrap().entry_m + 0.05, 0.0),
+            vehicle(3, blocker_path, blocker_exit + 15.0, 0.0),
+        ];
+        // How far either side of the point a body 2 m wide overlaps the other lane (at 70°: 1.42 m).
+        let theta = point.angle_rad;
+        let extent = 0.5 * sh.config().vehicle_width_m * (1.0 / theta.sin() + 1.0 / theta.tan());
+        let rear = vs[0].s_m - VEHICLE_LENGTH_M;
+        assert!(rear > s_standing && rear < s_standing + extent, "rear {} point {s_standing}", rear);
+        let mut g = G::new();
+        g.build(&map, &vs, 0.0).unwrap();
+        assert!(
+            !g.edges().iter().any(|e| (e.source, e.target) == (0, 1) || (e.source, e.target) == (1, 0)),
+            "the graph has no edge between the two: the standing one has cleared the point"
+        );
+        // The policy has the standing one brake and the other one go; everyone follows the advice for 4 s.
+        let mut proposed = [0.0; 8];
+        proposed[..3].copy_from_slice(&[-1.62, 4.9, 0.0]);
+        let mut vs: heapless::Vec<Vehicle, 8> = vs.iter().copied().collect();
+        let mut sh = shield();
+        for tick in 0..40 {
+            let mut g = G::new();
+            g.build(&map, &vs, 0.0).unwrap();
+            let mut verdicts = [Verdict::Advise(0.0); 8];
+            sh.check(&map, &g, &proposed, &mut verdicts);
+            for (v, verdict) in vs.iter_mut().zip(verdicts.iter()) {
+                let Verdict::Advise(a) = *verdict else { panic!("tick {tick}: {verdict:?}") };
+                let mut t = [0.0; HORIZON_STEPS + 1];
+                sh.roll(v, a, &mut t);
+                *v = Vehicle { s_m: t[1], speed_mps: (v.speed_mps + a * 0.1).clamp(0.0, 13.89), ..*v };
+            }
+            let in_the_way = vs[0].s_m - VEHICLE_LENGTH_M < s_standing + extent;
+            assert!(!(in_the_way && vs[1].s_m > s_starting - extent), "tick {tick}: {:?} hits {:?}", vs[1], vs[0]);
+        }
     }
 
     /// Keep clear: braking gently would bring a lone vehicle to rest 1.3 m into the first conflict zone of its
