@@ -86,6 +86,35 @@ pub struct Claim {
     pub regression_guard: bool,
 }
 
+/// `check --json`: the verdict as one JSON document, for a notebook or a sweep script.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Verdict {
+    /// The report checked.
+    pub report: String,
+    /// The expectations file checked against.
+    pub metrics: String,
+    /// Whether that file exists (without it, only claims and reference numbers are checked).
+    pub metrics_found: bool,
+    /// Every claim, in the order the text output lists them.
+    pub claims: Vec<Claim>,
+    /// Regression guards that fail (the command exits 1 when there is any).
+    pub regressions: usize,
+}
+
+impl Verdict {
+    /// The verdict on `claims` (from [`check`]) of `report` against `metrics`.
+    pub fn new(report: &Path, metrics: &Path, metrics_found: bool, claims: Vec<Claim>) -> Self {
+        let regressions = claims.iter().filter(|c| c.regression_guard && !c.holds).count();
+        Verdict {
+            report: report.display().to_string(),
+            metrics: metrics.display().to_string(),
+            metrics_found,
+            claims,
+            regressions,
+        }
+    }
+}
+
 /// Checks `report` (and `metrics`, if given); returns every claim.
 pub fn check(report: &Report, metrics: Option<&MetricsFile>) -> Vec<Claim> {
     let mut claims = Vec::new();

@@ -802,7 +802,7 @@ pub struct Selection {
 }
 
 /// What `select` reads of a per-ω record.
-#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SelectRecord {
     /// Index in the sweep.
     pub index: usize,
@@ -923,6 +923,166 @@ pub fn select(pareto: &[SelectRecord], max_co2_g_s: f64, min_speed_mps: f64) -> 
                 .collect();
             closest.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.omega.total_cmp(&b.1.omega)));
             Err(NoneQualifies { closest: closest.into_iter().take(3).map(|(_, r, why)| (r, why)).collect() })
+        }
+    }
+}
+
+/// `select --json`: the outcome of [`select`] as one JSON document (`selected` is `null` when nothing qualifies,
+/// and `closest` then lists the nearest misses).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SelectSummary {
+    /// The CO₂ limit, g/s.
+    pub max_co2_g_s: f64,
+    /// The speed limit, m/s.
+    pub min_speed_mps: f64,
+    /// Pareto policies considered.
+    pub considered: usize,
+    /// Of them, those that met both limits.
+    pub qualified: usize,
+    /// The policy picked.
+    pub selected: Option<SelectRecord>,
+    /// When none qualifies: the closest misses, closest first.
+    pub closest: Vec<Miss>,
+}
+
+/// A Pareto policy that missed a limit, and why.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Miss {
+    /// The policy.
+    pub record: SelectRecord,
+    /// What it misses.
+    pub why: String,
+}
+
+impl SelectSummary {
+    /// The summary of `select(pareto, max_co2_g_s, min_speed_mps)`'s `outcome`.
+    pub fn new(
+        pareto: &[SelectRecord],
+        max_co2_g_s: f64,
+        min_speed_mps: f64,
+        outcome: &Result<Selection, NoneQualifies>,
+    ) -> Self {
+        let (qualified, selected, closest) = match outcome {
+            Ok(s) => (s.qualified, Some(s.record.clone()), Vec::new()),
+            Err(none) => (
+                0,
+                None,
+                none.closest.iter().map(|(record, why)| Miss { record: record.clone(), why: why.clone() }).collect(),
+            ),
+        };
+        SelectSummary { max_co2_g_s, min_speed_mps, considered: pareto.len(), qualified, selected, closest }
+    }
+}
+
+/// `eval --json`: what the text summary says, as one JSON document (the whole report is in `report.json`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalSummary {
+    /// `report.json`'s path.
+    pub report: String,
+    /// ω evaluated.
+    pub omegas: usize,
+    /// Jobs run by this invocation.
+    pub jobs_run: usize,
+    /// Jobs reused from job files.
+    pub jobs_reused: usize,
+    /// Wall time, s.
+    pub wall_s: f64,
+    /// Collisions over the whole sweep.
+    pub collisions: usize,
+    /// Steps with a collision over the whole sweep.
+    pub crash_steps: usize,
+    /// The paper front (speed, −petrol CO₂), by efficiency descending.
+    pub paper: FrontSummary,
+    /// The reference front (speed, −all-vehicle CO₂ / 50).
+    pub reference: FrontSummary,
+    /// ω with stalled episodes (no trip finished for a long time with vehicles in the network).
+    pub stalled: Vec<StalledOmega>,
+}
+
+/// One front of an [`EvalSummary`].
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FrontSummary {
+    /// Hypervolume.
+    pub hypervolume: f64,
+    /// Its reference point.
+    pub hv_reference: Point,
+    /// The front's policies.
+    pub policies: Vec<FrontPolicy>,
+}
+
+/// One Pareto policy of a [`FrontSummary`].
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FrontPolicy {
+    /// ω.
+    pub omega: f32,
+    /// Its point on this front's axes.
+    pub point: Point,
+    /// Mean speed, m/s.
+    pub mean_speed_mps: Option<f64>,
+    /// Mean petrol CO₂ rate, g/s.
+    pub mean_petrol_co2_g_s: Option<f64>,
+    /// Δ_F, s.
+    pub fairness_gap_s: Option<f64>,
+    /// Collisions.
+    pub collisions: usize,
+    /// K-means group (paper front only).
+    pub cluster: Option<String>,
+}
+
+/// An ω some of whose episodes stalled.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StalledOmega {
+    /// ω.
+    pub omega: f32,
+    /// Stalled episodes.
+    pub stalled_episodes: usize,
+    /// Episodes.
+    pub episodes: usize,
+}
+
+impl EvalSummary {
+    /// The summary of `report`, written to `report_path`.
+    pub fn new(report: &Report, report_path: &Path) -> Self {
+        let front = |front: &Front, clusters: Option<&Clustering>| FrontSummary {
+            hypervolume: front.hypervolume,
+            hv_reference: front.hv_reference,
+            policies: front
+                .indices
+                .iter()
+                .zip(&front.points)
+                .enumerate()
+                .filter_map(|(rank, (&i, &point))| {
+                    let r = report.records.get(i)?;
+                    let cluster =
+                        clusters.and_then(|c| c.labels.get(rank).and_then(|&label| c.names.get(label))).cloned();
+                    Some(FrontPolicy {
+                        omega: r.omega,
+                        point,
+                        mean_speed_mps: r.mean_speed_mps,
+                        mean_petrol_co2_g_s: r.mean_petrol_co2_g_s,
+                        fairness_gap_s: r.fairness_gap_s,
+                        collisions: r.collisions,
+                        cluster,
+                    })
+                })
+                .collect(),
+        };
+        EvalSummary {
+            report: report_path.display().to_string(),
+            omegas: report.records.len(),
+            jobs_run: report.jobs_run,
+            jobs_reused: report.jobs_reused,
+            wall_s: report.wall_s,
+            collisions: report.records.iter().map(|r| r.collisions).sum(),
+            crash_steps: report.records.iter().map(|r| r.crash_steps).sum(),
+            paper: front(&report.fronts.paper, Some(&report.clusters)),
+            reference: front(&report.fronts.reference, None),
+            stalled: report
+                .records
+                .iter()
+                .filter(|r| r.stalled_episodes > 0)
+                .map(|r| StalledOmega { omega: r.omega, stalled_episodes: r.stalled_episodes, episodes: r.episodes })
+                .collect(),
         }
     }
 }

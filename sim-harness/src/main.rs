@@ -348,6 +348,9 @@ enum Command {
         /// Baselines to draw on the Pareto plot: a `baselines.json` written by `sim-harness baselines`.
         #[arg(long)]
         baselines: Option<PathBuf>,
+        /// Print the summary as one JSON document on stdout (`sim_harness::eval::EvalSummary`) instead of text.
+        #[arg(long)]
+        json: bool,
     },
     /// Compare an eval report with the paper's claims, the reference's numbers and `onnx/metrics.json`;
     /// exits 1 on a regression against `metrics.json`.
@@ -362,6 +365,10 @@ enum Command {
         /// `sim_harness::check`), keeping the other scenario's, then check against it.
         #[arg(long, value_name = "METRICS")]
         write_metrics: Option<PathBuf>,
+        /// Print the verdict as one JSON document on stdout (`sim_harness::check::Verdict`) instead of text;
+        /// the exit status is the same.
+        #[arg(long)]
+        json: bool,
     },
     /// Pick the fairest (smallest |Δ_F|) Pareto policy (paper definition) of an evaluation report whose mean
     /// petrol CO₂ and mean speed meet the limits; exits 2 when none does.
@@ -375,6 +382,10 @@ enum Command {
         /// Smallest mean speed, m/s.
         #[arg(long)]
         min_speed: f64,
+        /// Print the outcome as one JSON document on stdout (`sim_harness::eval::SelectSummary`; `selected` is
+        /// null when none qualifies) instead of text; the exit status is the same.
+        #[arg(long)]
+        json: bool,
     },
     /// Run the baselines (SUMO priority, all-way stop, actuated traffic light; through the RSU with the shield
     /// on: FCFS reservations, and `shield_full_throttle`, the shield alone over a policy that always proposes
@@ -442,6 +453,10 @@ enum Command {
         /// stderr, away from the protocol).
         #[arg(long, value_enum, default_value_t = SumoCoupling::Traci)]
         sumo: SumoCoupling,
+        /// Run every episode in sumo-gui (TraCI only), started at once and closed at each episode's end: how
+        /// the Python env's `render_mode="human"` shows an episode.
+        #[arg(long)]
+        gui: bool,
     },
 }
 
@@ -565,7 +580,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 InferOutput { backend: backend.label().to_string(), omega: graph.omega(), actions, over_capacity };
             println!("{}", serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?);
         }
-        Command::Eval { sim, omegas, episodes, jobs, out, keep, baselines } => {
+        Command::Eval { sim, omegas, episodes, jobs, out, keep, baselines, json } => {
             if sim.gui {
                 let ignored = jobs.filter(|&j| j > 1).map(|j| format!(" (--jobs {j} ignored)")).unwrap_or_default();
                 eprintln!("[eval] --gui: the jobs run one at a time in sumo-gui, finished ones are rerun{ignored}");
@@ -611,9 +626,15 @@ fn run(cli: Cli) -> Result<(), String> {
             for plot in eval::write_plots(&out, &report, &baselines)? {
                 eprintln!("wrote {}", plot.display());
             }
-            print_eval_summary(&report, &out);
+            if json {
+                let summary = eval::EvalSummary::new(&report, &out.join("report.json"));
+                println!("{}", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?);
+                warn_stalled(&report);
+            } else {
+                print_eval_summary(&report, &out);
+            }
         }
-        Command::Check { report, metrics, write_metrics } => {
+        Command::Check { report, metrics, write_metrics, json } => {
             let metrics = match write_metrics {
                 Some(path) => {
                     let (report_value, _) = sim_harness::check::load(&report, &path)?;
@@ -625,22 +646,36 @@ fn run(cli: Cli) -> Result<(), String> {
                 None => metrics,
             };
             let (report_value, metrics_value) = sim_harness::check::load(&report, &metrics)?;
-            if metrics_value.is_none() {
-                println!("(no {}: only claims and reference numbers are checked)", metrics.display());
-            }
             let claims = sim_harness::check::check(&report_value, metrics_value.as_ref());
-            for c in &claims {
-                let guard = if c.regression_guard { " [regression guard]" } else { "" };
-                println!("{:<6} {}: {}{guard}", if c.holds { "holds" } else { "FAILS" }, c.claim, c.figure);
+            let verdict = sim_harness::check::Verdict::new(&report, &metrics, metrics_value.is_some(), claims);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&verdict).map_err(|e| e.to_string())?);
+            } else {
+                if !verdict.metrics_found {
+                    println!("(no {}: only claims and reference numbers are checked)", metrics.display());
+                }
+                for c in &verdict.claims {
+                    let guard = if c.regression_guard { " [regression guard]" } else { "" };
+                    println!("{:<6} {}: {}{guard}", if c.holds { "holds" } else { "FAILS" }, c.claim, c.figure);
+                }
             }
-            let regressions = claims.iter().filter(|c| c.regression_guard && !c.holds).count();
+            let regressions = verdict.regressions;
             if regressions > 0 {
                 return Err(format!("{regressions} regression(s) against {}", metrics.display()));
             }
         }
-        Command::Select { report, max_co2, min_speed } => {
+        Command::Select { report, max_co2, min_speed, json } => {
             let pareto = eval::read_pareto_records(&report)?;
-            match eval::select(&pareto, max_co2, min_speed) {
+            let outcome = eval::select(&pareto, max_co2, min_speed);
+            if json {
+                let summary = eval::SelectSummary::new(&pareto, max_co2, min_speed, &outcome);
+                println!("{}", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?);
+                if outcome.is_err() {
+                    std::process::exit(2);
+                }
+                return Ok(());
+            }
+            match outcome {
                 Ok(selection) => {
                     let r = &selection.record;
                     println!(
@@ -719,19 +754,22 @@ fn run(cli: Cli) -> Result<(), String> {
                 eprintln!("wrote {}", path.display());
             }
         }
-        Command::Serve { stdio, work_dir, a_min, a_max, sumo } => {
+        Command::Serve { stdio, work_dir, a_min, a_max, sumo, gui } => {
             if !stdio {
                 return Err("serve: only --stdio is supported".into());
             }
             if !(a_min.is_finite() && a_max.is_finite() && a_min < 0.0 && a_max > 0.0) {
                 return Err(format!("serve: bounds [{a_min}, {a_max}] must be finite with a_min < 0 < a_max"));
             }
+            if gui && sumo == SumoCoupling::Libsumo {
+                return Err("serve: --gui needs --sumo traci (libsumo has no GUI)".into());
+            }
             let coupling = sumo.coupling();
             let output = serve_output(coupling)?;
             let temporary = work_dir.is_none();
             let work_dir = work_dir
                 .unwrap_or_else(|| std::env::temp_dir().join(format!("sim-harness-serve-{}", std::process::id())));
-            let options = sim_harness::serve::ServeOptions { work_dir: work_dir.clone(), a_min, a_max, coupling };
+            let options = sim_harness::serve::ServeOptions { work_dir: work_dir.clone(), a_min, a_max, coupling, gui };
             let mut input = std::io::stdin().lock();
             let mut output = std::io::BufWriter::new(output);
             let served = sim_harness::serve::serve(&mut input, &mut output, &options);
@@ -884,6 +922,12 @@ fn print_eval_summary(report: &eval::Report, out: &std::path::Path) {
             cluster.map_or("", String::as_str)
         );
     }
+    warn_stalled(report);
+    println!("wrote {}", out.join("report.json").display());
+}
+
+/// Warns on stderr of every ω with stalled episodes.
+fn warn_stalled(report: &eval::Report) {
     for r in report.records.iter().filter(|r| r.stalled_episodes > 0) {
         eprintln!(
             "sim-harness: warning: ω {:.3}: {} of {} episodes stalled (no trip finished for {} s with vehicles in the \
@@ -894,7 +938,6 @@ fn print_eval_summary(report: &eval::Report, out: &std::path::Path) {
             closed_loop::STALL_AFTER_S
         );
     }
-    println!("wrote {}", out.join("report.json").display());
 }
 
 /// Reads a `baselines.json` (from `sim-harness baselines`), if one is given.

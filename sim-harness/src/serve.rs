@@ -105,6 +105,8 @@ pub struct ServeOptions {
     pub a_max: f32,
     /// How each episode's SUMO runs (libsumo: in this process, one episode's simulation at a time).
     pub coupling: Coupling,
+    /// Run each episode in sumo-gui (TraCI only; libsumo has no GUI and the Reset is refused).
+    pub gui: bool,
 }
 
 enum Incoming {
@@ -240,7 +242,7 @@ impl<R: Read, W: Write> Server<'_, R, W> {
             omega,
             shield,
             work_dir: self.options.work_dir.clone(),
-            gui: false,
+            gui: self.options.gui,
             coupling: self.options.coupling,
         })
     }

@@ -146,3 +146,70 @@ fn worse_report_than_expectations_fails() {
     assert!(text.contains("2 regression(s)"), "{text}");
     let _ = std::fs::remove_dir_all(d);
 }
+
+/// `sim-harness ARGS` from the repository root: exit code, stdout alone (what `--json` writes), stderr.
+fn harness_stdout(args: &[&str]) -> (i32, String, String) {
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+        .args(args)
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+        .output()
+        .expect("binary runs");
+    let text = |bytes: &[u8]| String::from_utf8_lossy(bytes).into_owned();
+    (output.status.code().unwrap_or(-1), text(&output.stdout), text(&output.stderr))
+}
+
+/// `check --json` prints the text output's verdict as one JSON document, with the same exit status.
+#[test]
+fn check_json_is_the_verdict_as_one_document() {
+    let (code, text) = harness(&["check", "--report", "sim-harness/figures/report.json"]);
+    assert_eq!(code, 0, "{text}");
+    let (code, stdout, stderr) = harness_stdout(&["check", "--report", "sim-harness/figures/report.json", "--json"]);
+    assert_eq!(code, 0, "{stderr}");
+    let verdict: serde_json::Value = serde_json::from_str(&stdout).expect("stdout is one JSON document");
+    assert_eq!(verdict["report"], "sim-harness/figures/report.json");
+    assert_eq!(verdict["metrics"], "onnx/metrics.json");
+    assert_eq!(verdict["metrics_found"], true);
+    assert_eq!(verdict["regressions"], 0);
+    let claims = verdict["claims"].as_array().unwrap();
+    // One claim per line of the text verdict, in its order, with the same words.
+    let lines: Vec<&str> = text.lines().filter(|l| l.starts_with("holds") || l.starts_with("FAILS")).collect();
+    assert_eq!(claims.len(), lines.len(), "{stdout}");
+    for (claim, line) in claims.iter().zip(&lines) {
+        assert_eq!(line.starts_with("holds"), claim["holds"].as_bool().unwrap(), "{line}");
+        assert!(line.contains(claim["claim"].as_str().unwrap()) && line.contains(claim["figure"].as_str().unwrap()));
+        assert_eq!(line.ends_with("[regression guard]"), claim["regression_guard"].as_bool().unwrap(), "{line}");
+    }
+    assert_eq!(claims.iter().filter(|c| c["regression_guard"] == true).count(), 3);
+
+    // A worse report: exit 1, and the document still comes, counting the regressions.
+    let d = temp_dir("json");
+    let committed = concat!(env!("CARGO_MANIFEST_DIR"), "/figures/report.json");
+    let mut report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(committed).unwrap()).unwrap();
+    let hv = report["fronts"]["paper"]["hypervolume"].as_f64().unwrap();
+    report["fronts"]["paper"]["hypervolume"] = serde_json::json!(hv * 0.5);
+    let worse = d.join("worse.json");
+    std::fs::write(&worse, serde_json::to_string(&report).unwrap()).unwrap();
+    let (code, stdout, stderr) = harness_stdout(&["check", "--report", worse.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 1, "{stderr}");
+    let verdict: serde_json::Value = serde_json::from_str(&stdout).expect("stdout is one JSON document");
+    assert_eq!(verdict["regressions"], 1, "{stdout}");
+    assert!(stderr.contains("1 regression(s)"), "{stderr}");
+    let failing: Vec<&serde_json::Value> = verdict["claims"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["regression_guard"] == true && c["holds"] == false)
+        .collect();
+    assert_eq!(failing.len(), 1);
+    assert!(failing[0]["claim"].as_str().unwrap().contains("hypervolume"), "{stdout}");
+
+    // Without a metrics file the document says so (the text output's note is not printed).
+    let absent = d.join("absent.json");
+    let (code, stdout, _) =
+        harness_stdout(&["check", "--report", committed, "--metrics", absent.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0);
+    let verdict: serde_json::Value = serde_json::from_str(&stdout).expect("stdout is one JSON document");
+    assert_eq!(verdict["metrics_found"], false);
+    assert!(verdict["claims"].as_array().unwrap().iter().all(|c| c["regression_guard"] == false));
+    let _ = std::fs::remove_dir_all(d);
+}

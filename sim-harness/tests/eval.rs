@@ -179,3 +179,80 @@ fn select_picks_the_fairest_qualifying_pareto_policy() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("not an evaluation report"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+fn select_json(report: &Path, max_co2: &str, min_speed: &str) -> (Option<i32>, serde_json::Value) {
+    let mut args = vec!["--json"];
+    args.extend(["--max-co2", max_co2, "--min-speed", min_speed]);
+    let out = Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+        .args(["select", "--report"])
+        .arg(report)
+        .args(&args)
+        .output()
+        .expect("sim-harness runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let value =
+        serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("stdout is not one JSON document ({e}): {stdout}"));
+    (out.status.code(), value)
+}
+
+/// `select --json`: the same choice as the text output, and on no choice `selected: null`, the closest misses
+/// and the same exit status 2.
+#[test]
+fn select_json_gives_the_choice_or_the_closest_misses() {
+    let dir = temp_dir("select-json");
+    let report = write_report(&dir);
+    let (code, chosen) = select_json(&report, "3.0", "8.5");
+    assert_eq!(code, Some(0), "{chosen}");
+    assert_eq!(chosen["selected"]["index"], 2, "{chosen}");
+    assert!((chosen["selected"]["omega"].as_f64().unwrap() - 2.0 / 3.0).abs() < 1e-6);
+    assert_eq!(chosen["selected"]["fairness_gap_s"], 1.5);
+    assert_eq!((chosen["considered"].as_u64(), chosen["qualified"].as_u64()), (Some(3), Some(2)));
+    assert_eq!((chosen["max_co2_g_s"].as_f64(), chosen["min_speed_mps"].as_f64()), (Some(3.0), Some(8.5)));
+    assert_eq!(chosen["closest"], serde_json::json!([]));
+
+    let (code, none) = select_json(&report, "1.0", "13.0");
+    assert_eq!(code, Some(2), "{none}");
+    assert!(none["selected"].is_null() && none["qualified"] == 0, "{none}");
+    let closest = none["closest"].as_array().unwrap();
+    assert_eq!(closest.len(), 3);
+    assert!(closest.iter().all(|m| m["why"].as_str().unwrap().contains("CO2") && m["record"]["omega"].is_number()));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `eval --json`: one JSON document on stdout that agrees with `report.json` (a tiny sweep, then its rerun from
+/// the job files).
+#[test]
+fn eval_json_summarises_the_report() {
+    let dir = temp_dir("eval-json");
+    let model = concat!(env!("CARGO_MANIFEST_DIR"), "/../onnx/pareto.onnx");
+    let run = || {
+        let out = Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+            .args(["eval", "--json", "--model", model, "--omegas", "2", "--duration", "30", "--seed", "5"])
+            .args(["--jobs", "2", "--out"])
+            .arg(&dir)
+            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+            .output()
+            .expect("sim-harness runs");
+        assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        let value: serde_json::Value =
+            serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("stdout is not one JSON document ({e}): {stdout}"));
+        value
+    };
+    let summary = run();
+    let report: Report = serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(summary["report"], dir.join("report.json").display().to_string());
+    assert_eq!((summary["omegas"].as_u64(), summary["jobs_run"].as_u64()), (Some(2), Some(2)));
+    assert_eq!(summary["jobs_reused"], 0);
+    assert_eq!(summary["paper"]["hypervolume"].as_f64(), Some(report.fronts.paper.hypervolume));
+    assert_eq!(summary["reference"]["hypervolume"].as_f64(), Some(report.fronts.reference.hypervolume));
+    let omegas: Vec<f64> =
+        summary["paper"]["policies"].as_array().unwrap().iter().map(|p| p["omega"].as_f64().unwrap()).collect();
+    assert_eq!(omegas, report.fronts.paper.omegas.iter().map(|&w| f64::from(w)).collect::<Vec<_>>());
+    let collisions: usize = report.records.iter().map(|r| r.collisions).sum();
+    assert_eq!(summary["collisions"].as_u64(), Some(collisions as u64));
+    let again = run();
+    assert_eq!((again["jobs_run"].as_u64(), again["jobs_reused"].as_u64()), (Some(0), Some(2)));
+    assert_eq!(again["paper"], summary["paper"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
