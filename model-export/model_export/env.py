@@ -12,6 +12,11 @@ Observation (`observation_space`, a `Dict`):
 - `"omega"`: `[1]` float32, ω of the graph.
 `to_graph(obs)` gives back the exact `CompactGraph`.
 
+Registered as `ENV_ID` (`rsu/Intersection-v0`) when `model_export` is imported: `gymnasium.make(ENV_ID,
+scenario="paper", ...)` and `mo_gymnasium.make(ENV_ID, ...)` take the constructor's keyword arguments.
+`render_mode="human"` runs every episode in sumo-gui. `FlattenGraphObservation` turns the graph into one flat
+`Box` (fixed `N_MAX` slots and their mask) for algorithms that take vectors.
+
 Two `check_env` warnings are inherent to this design and expected: the action Box is `[a_min, a_max]` m/s²
 (not normalised to [-1, 1]), and the reward is a vector.
 """
@@ -20,7 +25,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, cast
 
 import gymnasium
 import numpy as np
@@ -29,8 +34,13 @@ from gymnasium.spaces import GraphInstance
 
 from model_export import contract
 from model_export.graphs import EDGE_DTYPE, CompactGraph
-from model_export.serve_client import DEFAULT_TIMEOUT_S, SCENARIOS, Observation, ServeClient, repo_root
+from model_export.serve_client import DEFAULT_TIMEOUT_S, SCENARIOS, Observation, ScenarioName, ServeClient, repo_root
 
+ENV_ID: Final[str] = "rsu/Intersection-v0"
+"""The Gymnasium id of `IntersectionEnv` (registered by `register_envs`, which `import model_export` runs)."""
+ENTRY_POINT: Final[str] = "model_export.env:IntersectionEnv"
+REWARD_NAMES: Final[tuple[str, ...]] = ("r_eff", "r_env", "r_saf")
+"""The objectives, in the reward vector's order."""
 HARNESS_ENV_VAR: Final[str] = "SIM_HARNESS"
 """Environment variable naming the sim-harness binary when `harness` is not given."""
 INV_DISTANCE_MAX: Final[float] = float(np.float32(1.0) / np.sqrt(np.float32(0.01)))
@@ -64,11 +74,13 @@ def scalarise_rows(rewards: np.ndarray, omegas: np.ndarray) -> np.ndarray:
 def to_graph(obs: dict[str, Any]) -> CompactGraph:
     """The `CompactGraph` an observation of `IntersectionEnv` holds, bit for bit (validated)."""
     graph: GraphInstance = obs["graph"]
+    # Gymnasium types `edges` loosely; this env's are the dict of observation_space's edge_space.
+    graph_edges = cast(dict[str, np.ndarray] | None, graph.edges)
     nodes = np.asarray(graph.nodes, np.float32).reshape(-1, contract.NODE_FEATURES)
     # A GraphInstance may carry no edges as None (Graph.sample does) instead of empty arrays.
-    has_edges = graph.edges is not None and graph.edge_links is not None
+    has_edges = graph_edges is not None and graph.edge_links is not None
     links = np.asarray(graph.edge_links).reshape(-1, 2) if has_edges else np.zeros((0, 2), np.int64)
-    relation = np.asarray(graph.edges["relation"]) if has_edges else np.zeros(0, np.int64)
+    relation = np.asarray(graph_edges["relation"]) if graph_edges is not None and has_edges else np.zeros(0, np.int64)
     # Checked before the narrowing to u8, which would wrap an out-of-range slot or relation silently.
     if links.size and not (links.min() >= 0 and links.max() < nodes.shape[0]):
         raise ValueError(f"edge_links: slots outside [0, {nodes.shape[0]})")
@@ -78,9 +90,9 @@ def to_graph(obs: dict[str, Any]) -> CompactGraph:
     edges = np.empty(links.shape[0], EDGE_DTYPE)
     edges["src"] = links[:, 0]
     edges["dst"] = links[:, 1]
-    if has_edges:
+    if graph_edges is not None and has_edges:
         edges["rel"] = relation
-        edges["feat"] = graph.edges["features"]
+        edges["feat"] = graph_edges["features"]
     out = CompactGraph(nodes, edges, float(np.asarray(obs["omega"], np.float32)[0]))
     out.validate()
     return out
@@ -120,10 +132,14 @@ class IntersectionEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
     `omega=None` draws ω ~ U[0, 1] per episode from `np_random`; `reset(options={"omega": w})` overrides it for
     one episode. The SUMO seed is `reset`'s `seed` when given, else drawn from `np_random`, so an env seeded once
     replays the same episodes. `sumo="libsumo"` runs SUMO inside the harness (same traffic; needs a harness built
-    with `--features libsumo`).
+    with `--features libsumo`). `render_mode="human"` runs each episode in sumo-gui (TraCI only; needs a display),
+    which draws every step as it happens: `render()` has nothing to do.
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    # Gymnasium declares `metadata` as an instance attribute, so it cannot be a ClassVar here.
+    metadata: dict[str, Any] = {"render_modes": ["human"], "render_fps": 10}  # noqa: RUF012
+    reward_dim: int = len(REWARD_NAMES)
+    """Objectives (MO-Gymnasium's attribute): `[R_eff, R_env, R_saf]`."""
 
     def __init__(
         self,
@@ -135,17 +151,21 @@ class IntersectionEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         work_dir: str | os.PathLike[str] | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         sumo: str = "traci",
+        render_mode: str | None = None,
     ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode {render_mode!r}: expected None or one of {self.metadata['render_modes']}")
         if scenario not in SCENARIOS:
             raise ValueError(f"scenario {scenario!r}: expected one of {sorted(SCENARIOS)}")
         if omega is not None and not 0.0 <= omega <= 1.0:
             raise ValueError(f"omega {omega} is outside [0, 1]")
-        self.scenario = scenario
+        self.scenario = cast(ScenarioName, scenario)
         self.duration_s = float(duration_s)
         self.shield = bool(shield)
         self.omega = omega
+        self.render_mode = render_mode
         self.client = ServeClient(harness if harness is not None else default_harness(), work_dir=work_dir,
-                                  timeout_s=timeout_s, sumo=sumo)
+                                  timeout_s=timeout_s, sumo=sumo, gui=render_mode == "human")
         ready = self.client.ready
         self.dt_s = ready.dt_s
         self.action_space = spaces.Box(ready.a_min, ready.a_max, (contract.N_MAX,), np.float32)
@@ -159,7 +179,7 @@ class IntersectionEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
             ),
             "omega": spaces.Box(0.0, 1.0, (1,), np.float32),
         })
-        self.reward_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
+        self.reward_space = spaces.Box(-np.inf, np.inf, (self.reward_dim,), np.float64)
         self._vehicles: list[int] | None = None
         self._episode_info: dict[str, Any] = {}
 
@@ -190,7 +210,77 @@ class IntersectionEnv(gymnasium.Env[dict[str, Any], np.ndarray]):
         info = {"time_s": tr.observation.time_s, **self._episode_info, **tr.info}
         return observation_of(tr.observation), tr.reward, tr.terminated, tr.truncated, info
 
+    def render(self) -> None:
+        """Nothing to do: with `render_mode="human"` sumo-gui draws each step itself, and there is no other mode."""
+        return None
+
     def close(self) -> None:
         """Shuts the server down (Close, wait, kill on timeout); idempotent."""
         self.client.close()
         super().close()
+
+
+def register_envs() -> None:
+    """Registers `ENV_ID` in Gymnasium's registry (what `gymnasium.make` and `mo_gymnasium.make` read); a no-op
+    when it is there already. The episode length is the scenario's (or `duration_s`), so no `TimeLimit` is
+    added."""
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point=ENTRY_POINT, max_episode_steps=None)
+
+
+class FlattenGraphObservation(gymnasium.ObservationWrapper[np.ndarray, np.ndarray, dict[str, Any]],
+                              gymnasium.utils.RecordConstructorArgs):
+    """`IntersectionEnv`'s graph as one flat float32 vector, for algorithms that cannot read graphs (MLPs).
+
+    The layout is the ONNX contract's dense inputs (`CompactGraph.to_dense`, onnx/README.md), each flattened and
+    concatenated in this order: `node_features` `[N_MAX, 4]` (empty slots zero), `node_mask` `[N_MAX]` (1 for a
+    vehicle), `omega` `[1]`, then with `edges=True` (the default) `adjacency` `[RELATIONS, N_MAX, N_MAX]`
+    (target, source) and `edge_features` `[N_MAX, N_MAX, 2]` (target, source). With `edges=False` only the first
+    three: 161 values instead of 10 401, and the pairs' relations and distances are lost. Slot `i` is the `i`-th
+    vehicle of the graph, as in the action. `unflatten` gives the dense tensors back.
+    """
+
+    def __init__(self, env: gymnasium.Env[dict[str, Any], np.ndarray], edges: bool = True) -> None:
+        gymnasium.utils.RecordConstructorArgs.__init__(self, edges=edges)
+        super().__init__(env)
+        self.edges = bool(edges)
+        self.parts: tuple[tuple[str, tuple[int, ...]], ...] = tuple(
+            (name, contract.INPUT_SHAPES[name][1:]) for name in self.part_names(self.edges))
+        """`(name, shape)` of each part of the vector, in order."""
+        low_high = {
+            "node_features": (_NODE_LOW, _NODE_HIGH),
+            "node_mask": (0.0, 1.0),
+            "omega": (0.0, 1.0),
+            "adjacency": (0.0, 1.0),
+            # Pairs without an edge hold zeros, inside both features' ranges.
+            "edge_features": (_EDGE_LOW, _EDGE_HIGH),
+        }
+        lows, highs = [], []
+        for name, shape in self.parts:
+            low, high = low_high[name]
+            lows.append(np.broadcast_to(np.asarray(low, np.float32), shape).ravel())
+            highs.append(np.broadcast_to(np.asarray(high, np.float32), shape).ravel())
+        self.observation_space = spaces.Box(np.concatenate(lows), np.concatenate(highs), dtype=np.float32)
+
+    @staticmethod
+    def part_names(edges: bool) -> tuple[str, ...]:
+        names = ("node_features", "node_mask", "omega")
+        return (*names, "adjacency", "edge_features") if edges else names
+
+    def observation(self, observation: dict[str, Any]) -> np.ndarray:
+        dense = to_graph(observation).to_dense()
+        return np.concatenate([dense[name].ravel() for name, _ in self.parts]).astype(np.float32, copy=False)
+
+    def unflatten(self, flat: np.ndarray) -> dict[str, np.ndarray]:
+        """The batch-1 dense tensors (the contract's shapes) a flat observation holds; without `edges` only its
+        three parts."""
+        flat = np.asarray(flat, np.float32)
+        if flat.shape != self.observation_space.shape:
+            raise ValueError(f"flat observation: expected shape {self.observation_space.shape}, got {flat.shape}")
+        out: dict[str, np.ndarray] = {}
+        start = 0
+        for name, shape in self.parts:
+            size = int(np.prod(shape))
+            out[name] = flat[start : start + size].reshape((1, *shape))
+            start += size
+        return out

@@ -57,6 +57,8 @@ MAX_FRAME_LEN: Final[int] = 1 << 20
 DEFAULT_TIMEOUT_S: Final[float] = 120.0
 """Longest wait for one response; a `Reset` of the paper scenario (netconvert, SUMO start) takes seconds."""
 SCENARIOS: Final[dict[str, int]] = {"paper": 0, "reference": 1}
+ScenarioName = Literal["paper", "reference"]
+"""A scenario `reset` accepts (the keys of `SCENARIOS`)."""
 """Scenario name → `Reset.scenario` variant index."""
 SUMO_COUPLINGS: Final[tuple[str, ...]] = ("traci", "libsumo")
 """The server's `--sumo` values: SUMO as its child over TraCI, or inside it through libsumo."""
@@ -226,7 +228,8 @@ class ServeClient:
     that it finds SUMO in the project's `.venv` (SUMO_HOME and PATH are honoured too). `work_dir` holds each
     episode's scenario files and `sumo.log` (default: a temporary folder, deleted once the server has exited).
     `sumo` is how the server runs SUMO: `"traci"` (a child process) or `"libsumo"` (inside the server, which
-    needs a harness built with `--features libsumo`).
+    needs a harness built with `--features libsumo`). `gui=True` runs each episode in sumo-gui (`serve --gui`,
+    TraCI only; it needs a display).
     """
 
     def __init__(
@@ -239,6 +242,7 @@ class ServeClient:
         a_min: float = contract.A_MIN,
         a_max: float = contract.A_MAX,
         cwd: str | os.PathLike[str] | None = None,
+        gui: bool = False,
     ) -> None:
         harness = Path(harness)
         if not (harness.is_file() and os.access(harness, os.X_OK)):
@@ -248,16 +252,22 @@ class ServeClient:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
         if sumo not in SUMO_COUPLINGS:
             raise ValueError(f"sumo {sumo!r}: expected one of {list(SUMO_COUPLINGS)}")
+        if gui and sumo != "traci":
+            raise ValueError(f"gui: sumo-gui runs over TraCI only, not sumo={sumo!r}")
         self.timeout_s = float(timeout_s)
         # `--a-min=-5.0`, one argument: a separate "-5.0" could be taken for a flag.
         args = [str(harness.resolve()), "serve", "--stdio", f"--a-min={float(a_min)!r}", f"--a-max={float(a_max)!r}",
                 f"--sumo={sumo}"]
+        if gui:
+            args.append("--gui")
         # Without a work_dir the client makes the temporary folder itself, not the server: a killed server could
         # not delete its own.
         self._temp_dir = tempfile.mkdtemp(prefix="sim-harness-serve-") if work_dir is None else None
         self.work_dir = Path(work_dir).resolve() if work_dir is not None else Path(self._temp_dir or "")
         """Where the episodes' scenario files and `sumo.log` go."""
         args.append(f"--work-dir={self.work_dir}")
+        self.command: tuple[str, ...] = tuple(args)
+        """The server's command line."""
         # A file, not a pipe, for stderr: nobody has to drain it, and its tail is there to quote after a crash.
         self._stderr: IO[bytes] = tempfile.TemporaryFile(prefix="sim-harness-serve-stderr-")
         try:
@@ -298,18 +308,18 @@ class ServeClient:
         d = self._request(_SMALL_VARINTS[_HELLO] + _varint(PROTOCOL_VERSION), _READY)
 
         def parse() -> Ready:
-            sizes = [d.varint() for _ in range(5)]
+            version, n_max, relations, node_features, edge_features = (d.varint() for _ in range(5))
             a_min, a_max = (_F32.unpack_from(d.buf, d.take(4))[0] for _ in range(2))
             (dt_s,) = _F64.unpack_from(d.buf, d.take(8))
             d.finish()
-            return Ready(*sizes, a_min, a_max, dt_s)
+            return Ready(version, n_max, relations, node_features, edge_features, a_min, a_max, dt_s)
 
         ready = self._decode(parse)
         if ready.version != PROTOCOL_VERSION:
             self._broken(f"Ready.version = {ready.version}, this client speaks {PROTOCOL_VERSION}")
         return ready
 
-    def reset(self, scenario: Literal["paper", "reference"], seed: int, omega: float, duration_s: float,
+    def reset(self, scenario: ScenarioName, seed: int, omega: float, duration_s: float,
               shield: bool) -> Observation:
         """Starts an episode (ending any running one); `duration_s` 0 keeps the scenario's own duration."""
         if scenario not in SCENARIOS:
@@ -509,7 +519,7 @@ def _default_cwd() -> Path | None:
     return root if (root / "Cargo.toml").is_file() else None
 
 
-def bench(harness: str | os.PathLike[str], scenario: Literal["paper", "reference"], duration_s: float,
+def bench(harness: str | os.PathLike[str], scenario: ScenarioName, duration_s: float,
           episodes: int, shield: bool = True) -> float:
     """Steps per second over whole episodes, an action (0.5 m/s²) for every vehicle; resets not timed."""
     steps, seconds = 0, 0.0
@@ -533,7 +543,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--paper-duration", type=float, default=300.0, help="s of each paper episode")
     args = parser.parse_args()
-    for scenario, duration_s in (("paper", args.paper_duration), ("reference", 0.0)):
+    cases: tuple[tuple[ScenarioName, float], ...] = (("paper", args.paper_duration), ("reference", 0.0))
+    for scenario, duration_s in cases:
         rate = bench(args.harness, scenario, duration_s, args.episodes)
         print(f"{scenario}: {rate:.0f} steps/s")
 
