@@ -26,7 +26,8 @@ a transition are conditioned on the one ω stored with it (see `replay.py`).
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -60,17 +61,21 @@ class TD3Config:
 
 @dataclass(frozen=True)
 class UpdateInfo:
-    """Losses of one update; `actor_loss` is None on the critic-only updates of the policy delay."""
+    """Losses of one update; `actor_loss` is None on the critic-only updates of the policy delay. `q_mean` and
+    `target_mean` are the mean over the minibatch (this learner's share of it) and both critic heads of Q(s, a)
+    before the step and of the TD target: what the critic estimates, for watching training (TensorBoard)."""
 
     critic_loss: float
     actor_loss: float | None
+    q_mean: float = math.nan
+    target_mean: float = math.nan
 
 
 Reduce = Callable[[torch.Tensor], None]
 """Sums a flat f32 tensor over all learners in place, every learner getting the same bits (`learners.py`)."""
 
 
-def _views(buffer: torch.Tensor, like: list[torch.Tensor]) -> list[torch.Tensor]:
+def _views(buffer: torch.Tensor, like: Sequence[torch.Tensor]) -> list[torch.Tensor]:
     """Consecutive views of `buffer` shaped as the tensors of `like`, from its start."""
     views, offset = [], 0
     for tensor in like:
@@ -222,7 +227,8 @@ class TD3:
             self.critic = TwinCritic(a_min=a_min, a_max=a_max)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_parameters, self.actor_target_parameters = FlatParameters(self.actor), FlatParameters(self.actor_target)
+        self.actor_parameters = FlatParameters(self.actor)
+        self.actor_target_parameters = FlatParameters(self.actor_target)
         self.critic_parameters = FlatParameters(self.critic)
         self.critic_target_parameters = FlatParameters(self.critic_target)
         self.critic_gradients = FlatGradients(self.critic)
@@ -308,13 +314,15 @@ class TD3:
         with torch.no_grad():
             critic_input = self.critic.node_input(states, batch.actions)
             per_node, saved = trunk_forward(self._critic_heads, inputs, critic_input)
-            error = _graph_mean(states, per_node) - target_q.unsqueeze(1)  # [G, 2]
+            q = _graph_mean(states, per_node)  # [G, 2]
+            error = q - target_q.unsqueeze(1)
             grad_nodes = _graph_mean_backward(states, error * (2.0 / size))  # [2, V]
             _, grads = trunk_backward(grad_nodes, self._critic_heads, inputs, critic_input, saved, False, True)
             self._store(self.critic_gradients, grads, self._critic_flat_order, error.square().sum() / size, reduce)
         self.critic_gradients.clip_norm_(cfg.critic_grad_norm)
         self.critic_optimizer.step()
         critic_loss_value = self.critic_gradients.loss.item()
+        q_mean, target_mean = float(q.mean()), float(target_q.mean())
         self.critic_updates += 1
 
         actor_loss_value: float | None = None
@@ -340,7 +348,7 @@ class TD3:
             soft_update(self.critic_target_parameters, self.critic_parameters, cfg.tau)
             soft_update(self.actor_target_parameters, self.actor_parameters, cfg.tau)
             actor_loss_value = self.actor_gradients.loss.item()
-        return UpdateInfo(critic_loss_value, actor_loss_value)
+        return UpdateInfo(critic_loss_value, actor_loss_value, q_mean, target_mean)
 
     @staticmethod
     def _store(gradients: FlatGradients, grads: list[torch.Tensor], order: list[int], loss: torch.Tensor,

@@ -5,7 +5,7 @@
         [--update-every 1] [--eval-every 5000]
         [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
         [--episode-duration 0] [--shield off|on] [--threads 1] [--learners 1] [--eval-sumo traci|libsumo]
-        [--env-sumo traci|libsumo]
+        [--env-sumo traci|libsumo] [--tensorboard on|off]
 
 The loop, top to bottom:
 
@@ -38,7 +38,9 @@ The run directory `--out` defaults to `<runs>/<scenario>/seed<S>`, where `<runs>
 Outputs in `--out`: `training.csv` (one row per evaluation), `episodes.csv`, `best.onnx`, `best_actor.pt`,
 `actor.pt` (latest actor state_dict; both `.pt` files load with `model_export.export --checkpoint`),
 `checkpoint/`, `status.json` (the run's position, written with each checkpoint: what `model_export.plan`
-reads), `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written atomically.
+reads), `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every file is written atomically,
+but `tb/`: TensorBoard event files (`model_export.board`: losses, Q estimates, per-objective episode returns,
+collisions, steps/s, the evaluations; `tensorboard --logdir ~/rsu-runs`), appended to as the run goes.
 
 Cost (reference scenario, release harness with libsumo, 2-core AVX2 VM, 2026-12-18, `--learners 2 --eval-sumo
 libsumo --env-sumo libsumo`, the minibatch split equally): a whole 300 000-step run took 0.92 h (seed 8), 11.1 ms
@@ -72,6 +74,7 @@ import numpy as np
 import torch
 
 from model_export import contract, export
+from model_export.board import Board, BoardError
 from model_export.env import IntersectionEnv, scalarise, to_graph
 from model_export.learners import ParallelLearners, Prefetched
 from model_export.networks import Actor
@@ -171,6 +174,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--shield", choices=("on", "off"), default="off",
                         help="safety shield while training and in its evaluations (off: the policy learns from its own "
                              "collisions; on: it learns what the RSU ships, the shield filtering its proposals)")
+    parser.add_argument("--tensorboard", choices=("on", "off"), default="on",
+                        help="write TensorBoard event files to OUT/tb (model_export.board; they change nothing else "
+                             "of the run)")
     args = parser.parse_args(argv)
     if args.out is None:
         args.out = default_run_dir(args.scenario, args.seed)
@@ -446,6 +452,10 @@ def train(args: argparse.Namespace) -> RunState:
         print(f"[train] resumed at step {run.step}, episode {run.episodes}, buffer {len(buffer)}", file=sys.stderr)
     else:
         buffer, run = ReplayBuffer(), RunState()
+    try:
+        board = Board(out, run.step if args.resume else None) if args.tensorboard == "on" else None
+    except BoardError as error:
+        raise TrainError(str(error)) from None
     process_start = time.perf_counter()
     wall_before = run.wall_s
 
@@ -475,6 +485,10 @@ def train(args: argparse.Namespace) -> RunState:
             "act_s": round(run.act_s, 3), "env_s": round(run.env_s, 3), "learn_s": round(run.learn_s, 3),
             "learn_wait_s": round(run.learn_wait_s, 3),
         })
+        if board is not None:
+            board.scalars(run.step, {"eval/hypervolume": result.hypervolume, "eval/front_size": result.front_size,
+                                     "eval/collisions": result.collisions, "eval/crash_steps": result.crash_steps,
+                                     "eval/wall_s": result.wall_s, "eval/best": int(is_best)})
         run.critic_loss_sum, run.critic_loss_count, run.actor_loss_sum, run.actor_loss_count = 0.0, 0, 0.0, 0
         run.act_s, run.env_s, run.learn_s, run.learn_wait_s = 0.0, 0.0, 0.0, 0.0
         run.next_eval = (run.step // args.eval_every + 1) * args.eval_every
@@ -491,6 +505,8 @@ def train(args: argparse.Namespace) -> RunState:
         # between rewrites them from the checkpoint when it resumes).
         save_checkpoint(out, args, agent, buffer, rng, run, wall_s())
         write_logs(out, run)
+        if board is not None:
+            board.flush()  # what a resume keeps is on disk (the events after a checkpoint are purged on resume)
         last_checkpoint = time.perf_counter()
 
     def checkpoint_due(episode_wall_s: float) -> bool:
@@ -505,8 +521,10 @@ def train(args: argparse.Namespace) -> RunState:
         env = IntersectionEnv(scenario=args.scenario, duration_s=args.episode_duration, shield=args.shield == "on",
                               harness=str(harness), work_dir=str(out / "env"), sumo=args.env_sumo)
         run_episodes(args, agent, env, rng, buffer, run, learners, evaluate_and_checkpoint, checkpoint,
-                     checkpoint_due)
+                     checkpoint_due, board)
     finally:
+        if board is not None:
+            board.close()
         if env is not None:
             env.close()
         if learners is not None:
@@ -519,9 +537,9 @@ def train(args: argparse.Namespace) -> RunState:
 def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng: np.random.Generator,
                  buffer: ReplayBuffer, run: RunState, learners: ParallelLearners | None,
                  evaluate_and_checkpoint: Callable[[], None], checkpoint: Callable[[], None],
-                 checkpoint_due: Callable[[float], bool]) -> None:
+                 checkpoint_due: Callable[[float], bool], board: Board | None = None) -> None:
     """Episodes until `args.steps`: acting, storing, one update per step after the start steps, evaluations,
-    checkpoints."""
+    checkpoints; each episode's figures to `board` when given."""
     a_min, a_max = agent.a_min, agent.a_max
     last_progress = time.perf_counter()
     steps_at_progress = run.step
@@ -535,6 +553,10 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
         state = to_graph(observation)
         totals = np.zeros(3)
         episode_return, collisions, arrivals, start_step = 0.0, 0, 0, run.step
+        # For the board only: the episode's update figures (sums, counts) and phase times.
+        updates = np.zeros(4)  # critic loss, Q, TD target sums; update count
+        actor_updates = np.zeros(2)  # actor loss sum, count
+        episode_phases = np.zeros(3)
         done = False
         while not done:
             n = state.num_nodes
@@ -572,9 +594,11 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
                     update = agent.update(prefetched.to_batch())
                 run.critic_loss_sum += update.critic_loss
                 run.critic_loss_count += 1
+                updates += (update.critic_loss, update.q_mean, update.target_mean, 1)
                 if update.actor_loss is not None:
                     run.actor_loss_sum += update.actor_loss
                     run.actor_loss_count += 1
+                    actor_updates += (update.actor_loss, 1)
             learned = time.perf_counter()
             learning = (started - fetch_started) + (learned - stepped)
             run.act_s += acted - started
@@ -582,6 +606,7 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             run.learn_s += learning
             run.learn_wait_s += waited
             phases += (acted - started, stepped - acted, learning, waited)
+            episode_phases += (acted - started, stepped - acted, learning)
             totals += reward
             episode_return += float(scalarise(reward, omega))
             collisions += int(info["collisions"])
@@ -613,6 +638,21 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             "r_eff": float(totals[0]), "r_env": float(totals[1]), "r_saf": float(totals[2]),
             "collisions": collisions, "arrivals": arrivals, "terminated": int(terminated),
         })
+        if board is not None:
+            steps = run.step - start_step
+            act_ms, env_ms, learn_ms = 1e3 * episode_phases / max(steps, 1)
+            board.scalars(run.step, {
+                "episode/return": episode_return, "episode/r_eff": totals[0], "episode/r_env": totals[1],
+                "episode/r_saf": totals[2], "episode/omega": omega, "episode/steps": steps,
+                "episode/collisions": collisions, "episode/arrivals": arrivals,
+                "train/critic_loss": mean_or_nan(updates[0], int(updates[3])),
+                "train/q_mean": mean_or_nan(updates[1], int(updates[3])),
+                "train/td_target_mean": mean_or_nan(updates[2], int(updates[3])),
+                "train/actor_loss": mean_or_nan(actor_updates[0], int(actor_updates[1])),
+                "train/buffer": len(buffer),
+                "speed/steps_per_s": steps / max(time.perf_counter() - episode_started, 1e-9),
+                "speed/act_ms": act_ms, "speed/env_ms": env_ms, "speed/learn_ms": learn_ms,
+            })
         # ---- at an episode end: evaluate when due, checkpoint at the end of the run and when time says ----
         if run.step >= run.next_eval:
             evaluate_and_checkpoint()

@@ -4,7 +4,9 @@ in-training evaluation through `sim-harness eval`, checkpoints, and resume equiv
 from __future__ import annotations
 
 import csv
+import itertools
 import json
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -12,8 +14,9 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from model_export import contract, export, train
+from model_export import board, contract, export, train
 from model_export.scenes import random_scene
 
 HARNESS = Path(__file__).resolve().parents[2] / "target" / "debug" / "sim-harness"
@@ -47,6 +50,18 @@ def first_end_past(ends: list[int], step: int) -> int:
     return next(end for end in ends if end >= step)
 
 
+def board_scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """The run's TensorBoard series as TensorBoard reads them (a resume's purge applied)."""
+    accumulator = EventAccumulator(str(run_dir / board.TB_DIR), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
+
+
+def f32(value: str | float) -> float:
+    """What an event file keeps of a number (float32)."""
+    return float(np.float32(float(value)))
+
+
 @pytest.fixture(scope="module")
 def straight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     threads = torch.get_num_threads()  # train() sets one thread; give the rest of the session its own
@@ -74,7 +89,7 @@ def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, t
     # and the evaluation itself).
     phases = ("act_s", "env_s", "learn_s")
     assert all(float(rows[0][p]) == 0.0 for p in phases)
-    for before, row in zip(rows, rows[1:]):
+    for before, row in itertools.pairwise(rows):
         assert all(float(row[p]) > 0.0 for p in phases)
         assert sum(float(row[p]) for p in phases) <= float(row["wall_s"]) - float(before["wall_s"])
     assert all(float(row["learn_wait_s"]) == 0.0 for row in rows)  # one learner: nobody to wait for
@@ -104,6 +119,30 @@ def test_a_short_run_writes_its_logs_checkpoint_and_best_model(straight: Path, t
     np.testing.assert_allclose(onnx_out, torch_out, atol=export.TOLERANCE)
     assert export.main(["--checkpoint", str(straight / "best_actor.pt"), "--out", str(tmp_path / "re.onnx"),
                         "--golden-scenes", str(tmp_path / "none.json")]) == 0
+
+
+def test_a_run_writes_tensorboard_events_that_match_its_csvs(straight: Path) -> None:
+    scalars = board_scalars(straight)
+    rows = read_csv(straight / "training.csv")
+    for tag, column in (("eval/hypervolume", "hypervolume"), ("eval/front_size", "front_size"),
+                        ("eval/collisions", "collisions"), ("eval/crash_steps", "crash_steps"),
+                        ("eval/best", "best")):
+        assert scalars[tag] == [(int(r["step"]), f32(r[column])) for r in rows], tag
+    episodes = read_csv(straight / "episodes.csv")
+    ends = episode_ends(straight)
+    for tag, column in (("episode/return", "return"), ("episode/r_eff", "r_eff"), ("episode/r_env", "r_env"),
+                        ("episode/r_saf", "r_saf"), ("episode/omega", "omega"), ("episode/steps", "steps"),
+                        ("episode/collisions", "collisions"), ("episode/arrivals", "arrivals")):
+        assert scalars[tag] == [(end, f32(e[column])) for end, e in zip(ends, episodes, strict=True)], tag
+    # Updates start at step 100 (--start-steps): the losses and Q estimates of the episodes that had any.
+    learning = [end for end, e in zip(ends, episodes, strict=True) if end > 100]
+    for tag in ("train/critic_loss", "train/q_mean", "train/td_target_mean", "train/actor_loss"):
+        assert [step for step, _ in scalars[tag]] == learning, tag
+        assert all(math.isfinite(v) for _, v in scalars[tag]), tag
+    assert all(v > 0 for _, v in scalars["train/critic_loss"])
+    assert [v for _, v in scalars["train/buffer"]] == [float(end) for end in ends]  # every transition had vehicles
+    for tag in ("speed/steps_per_s", "speed/act_ms", "speed/env_ms"):
+        assert len(scalars[tag]) == len(ends) and all(v > 0 for _, v in scalars[tag]), tag
 
 
 def evaluated_with_shield(run_dir: Path) -> set[bool]:
@@ -142,6 +181,19 @@ def test_resumed_run_equals_an_uninterrupted_one(straight: Path, tmp_path: Path)
     assert resumed.step == ends[-1]
     assert_same_run(tmp_path, straight)
     assert (tmp_path / "best.onnx").read_bytes() == (straight / "best.onnx").read_bytes()
+    assert_same_board(tmp_path, straight)
+
+
+def assert_same_board(a: Path, b: Path) -> None:
+    """The same TensorBoard series but those of timings: a resumed run's board reads as the uninterrupted one's."""
+    timing = ("speed/", "eval/wall_s")
+    series_a, series_b = board_scalars(a), board_scalars(b)
+    assert series_a.keys() == series_b.keys()
+    for tag in series_a:
+        if not tag.startswith(timing):
+            assert series_a[tag] == series_b[tag], tag
+        else:
+            assert [s for s, _ in series_a[tag]] == [s for s, _ in series_b[tag]], tag
 
 
 class Killed(BaseException):
@@ -154,7 +206,7 @@ def test_a_run_killed_while_writing_a_checkpoint_resumes_from_the_one_before(
     replay file is written but before its state is: the resumed run starts from the second checkpoint, redoes
     the episodes since, and ends as the uninterrupted run."""
     real_save = train.atomic_torch_save
-    states_written = []
+    states_written: list[int] = []
 
     def killed_on_third_state(obj: object, path: Path) -> None:
         if path.name == "state.pt":
@@ -179,6 +231,9 @@ def test_a_run_killed_while_writing_a_checkpoint_resumes_from_the_one_before(
     assert_same_run(tmp_path, straight)
     assert len(list(checkpoint.glob("replay-*.npz"))) == 1  # the orphan went with the next checkpoint
     assert json.loads((tmp_path / "status.json").read_text())["finished"]
+    # The killed process had logged the episode after its last checkpoint; the resume purged it and redid it.
+    assert len(list((tmp_path / board.TB_DIR).iterdir())) == 2
+    assert_same_board(tmp_path, straight)
 
 
 def test_the_checkpoint_interval_bounds_the_gap_between_checkpoints(tmp_path: Path,
@@ -194,8 +249,9 @@ def test_the_checkpoint_interval_bounds_the_gap_between_checkpoints(tmp_path: Pa
         real_save(obj, path)
 
     monkeypatch.setattr(train, "atomic_torch_save", recording)
-    run(tmp_path / "rare", 120, "--eval-every", "1000", "--checkpoint-every-s", "100000")
+    run(tmp_path / "rare", 120, "--eval-every", "1000", "--checkpoint-every-s", "100000", "--tensorboard", "off")
     assert [int(r["step"]) for r in read_csv(tmp_path / "rare" / "training.csv")] == [0]
+    assert not (tmp_path / "rare" / board.TB_DIR).exists()
     assert steps_saved == [0, episode_ends(tmp_path / "rare")[-1]]
     steps_saved.clear()
     run(tmp_path / "every", 120, "--eval-every", "1000", "--checkpoint-every-s", "0")
