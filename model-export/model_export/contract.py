@@ -71,3 +71,11 @@ META_A_MAX: Final[str] = "rsu.a_max"
 META_SEED: Final[str] = "rsu.seed"
 META_SOURCE: Final[str] = "rsu.source"
 SOURCE_SEEDED_INIT: Final[str] = "seeded-init"
+
+# ModelProto fields that ONNX tools (Netron, onnx.load, onnxruntime's modelmeta) show.
+MODEL_DOMAIN: Final[str] = "rsu"
+"""`ModelProto.domain`: the namespace of this project's models, as the `rsu.*` metadata keys use it."""
+MODEL_VERSION: Final[int] = 1
+"""`ModelProto.model_version`: the version of the exported graph (the network of onnx/README.md under contract
+`CONTRACT_VERSION`). Bumped when the architecture or the contract changes; models of the same graph but other
+weights share it (`rsu.source` and `rsu.seed` tell them apart)."""

@@ -146,7 +146,7 @@ def trace_to_onnx(actor: Actor) -> onnx.ModelProto:
             torch.onnx.export(
                 actor,
                 example_inputs(),
-                buffer,
+                buffer,  # type: ignore[arg-type]  # torch's stub says a path; a binary file object works (documented)
                 dynamo=False,
                 opset_version=contract.OPSET,
                 do_constant_folding=False,  # folding could merge or rename the parameter initializers
@@ -157,10 +157,30 @@ def trace_to_onnx(actor: Actor) -> onnx.ModelProto:
     return onnx.load_from_string(buffer.getvalue())
 
 
+def doc_string(actor: Actor, seed: int, source: str) -> str:
+    """`ModelProto.doc_string`: what the model is, its contract and what ω means, for a person reading the file
+    in an ONNX tool."""
+    n, r = contract.N_MAX, contract.RELATIONS
+    return (
+        f"RSU intersection actor: an omega-conditioned relational graph network (2 RGCN layers, hidden width "
+        f"{contract.HIDDEN}) that advises one longitudinal acceleration per vehicle at an unsignalised "
+        f"intersection, the policy of omega-conditioned multi-objective TD3. Tensor contract version "
+        f"{contract.CONTRACT_VERSION} (onnx/README.md; metadata rsu.contract_version): inputs node_features [1, {n}, "
+        f"{contract.NODE_FEATURES}] ([s, v, a, k] per vehicle slot), node_mask [1, {n}], adjacency "
+        f"[1, {r}, {n}, {n}] (edge j -> i of relation r), edge_features [1, {n}, {n}, {contract.EDGE_FEATURES}] "
+        f"([1/d, chi/pi]), omega [1, 1]; output {contract.OUTPUT_NAME} [1, {n}], m/s^2 in "
+        f"[{actor.a_min!r}, {actor.a_max!r}] (rsu.a_min, rsu.a_max), exactly 0 in padding slots. "
+        f"omega in [0, 1] is the trade-off the policy is asked for: training maximises the return of "
+        f"R_omega = omega * R_eff + (1 - omega) * R_env + R_saf, so omega = 1 favours efficiency (speed) and "
+        f"omega = 0 the environment (CO2), with safety weighted fully at every omega. "
+        f"Weights: {source} (seed {seed}; rsu.source, rsu.seed)."
+    )
+
+
 def set_metadata(model: onnx.ModelProto, actor: Actor, seed: int, source: str,
                  extra: dict[str, str] | None = None) -> None:
     """Write the `rsu.*` metadata the Rust loaders read, and any `extra` keys (replacing earlier values of those
-    keys)."""
+    keys); and the ModelProto's own `domain`, `model_version` and `doc_string`, which ONNX tools show."""
     values = {
         **(extra or {}),
         contract.META_CONTRACT_VERSION: str(contract.CONTRACT_VERSION),
@@ -176,6 +196,9 @@ def set_metadata(model: onnx.ModelProto, actor: Actor, seed: int, source: str,
     model.metadata_props.extend(kept)
     for key, value in values.items():
         model.metadata_props.add(key=key, value=value)
+    model.domain = contract.MODEL_DOMAIN
+    model.model_version = contract.MODEL_VERSION
+    model.doc_string = doc_string(actor, seed, source)
 
 
 def _value_info_shape(info: onnx.ValueInfoProto) -> tuple[int | str, ...]:

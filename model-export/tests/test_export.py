@@ -73,6 +73,30 @@ def test_metadata(exported: Path) -> None:
     }
 
 
+def test_model_fields_that_onnx_tools_show(exported: Path) -> None:
+    """domain, model_version and doc_string on the ModelProto, as onnxruntime's model metadata (what Netron and
+    other tools show) reports them beside the `rsu.*` keys."""
+    model = onnx.load(exported)
+    assert model.domain == contract.MODEL_DOMAIN == "rsu"
+    assert model.model_version == contract.MODEL_VERSION == 1
+    doc = model.doc_string
+    for needle in ("Tensor contract version 1", "R_omega = omega * R_eff + (1 - omega) * R_env + R_saf",
+                   "omega = 1 favours efficiency", "omega = 0 the environment", "[1, 32, 4]", "[-5.0, 5.0]",
+                   "Weights: seeded-init (seed 3"):
+        assert needle in doc, (needle, doc)
+    meta = export.onnxruntime_session(exported.read_bytes()).get_modelmeta()
+    assert (meta.domain, meta.version, meta.description) == ("rsu", 1, doc)
+    assert meta.custom_metadata_map["rsu.contract_version"] == "1"
+    assert model.producer_name == "pytorch"  # the exporter's own field, left as torch writes it
+
+
+def test_re_exporting_describes_the_new_source(exported: Path, tmp_path: Path) -> None:
+    out = _export(tmp_path, "--checkpoint", str(exported), "--source", "train:paper:seed1:step5000", "--a-max", "4")
+    model = onnx.load(out)
+    assert model.doc_string.count("Weights:") == 1 and "Weights: train:paper:seed1:step5000 (seed 0" in model.doc_string
+    assert "[-5.0, 4.0]" in model.doc_string and model.model_version == 1
+
+
 def test_onnxruntime_matches_torch(exported: Path) -> None:
     torch.manual_seed(3)
     actor = Actor().eval()
@@ -155,7 +179,7 @@ def test_verify_model_names_a_missing_initializer(exported: Path) -> None:
     for init in model.graph.initializer:
         if init.name == "head.bias":
             init.name = "head.b"
-    with pytest.raises(export.ExportError, match="initializer head.bias is missing"):
+    with pytest.raises(export.ExportError, match=r"initializer head\.bias is missing"):
         export.verify_model(model, actor)
 
 

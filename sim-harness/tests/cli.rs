@@ -163,3 +163,60 @@ fn an_untrained_model_is_said_to_be_one() {
     assert_eq!(untrained, seeded, "{text}");
     let _ = std::fs::remove_dir_all(out);
 }
+
+/// `serve --gui` runs sumo-gui over TraCI; with libsumo (no GUI) it is refused before anything starts.
+#[test]
+fn serve_gui_needs_traci() {
+    let (code, text) = harness(&["serve", "--stdio", "--gui", "--sumo", "libsumo"]);
+    assert_eq!(code, 1, "{text}");
+    assert!(text.contains("--gui needs --sumo traci") && !text.contains("panicked"), "{text}");
+    let (code, text) = harness(&["serve", "--help"]);
+    assert_eq!(code, 0, "{text}");
+    assert!(text.contains("--gui") && text.contains("sumo-gui"), "{text}");
+}
+
+/// `infer`'s JSON output (stdout alone) for `model` on the two-vehicle scene.
+fn infer_json(model: &std::path::Path, backend: &str) -> serde_json::Value {
+    let scene = concat!(env!("CARGO_MANIFEST_DIR"), "/scenes/two_vehicle_crossing.json");
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+        .args(["infer", "--scene", scene, "--backend", backend, "--model"])
+        .arg(model)
+        .output()
+        .expect("binary runs");
+    assert!(output.status.success(), "{backend}: {}", String::from_utf8_lossy(&output.stderr));
+    serde_json::from_slice(&output.stdout).expect("infer prints JSON")
+}
+
+/// A file the Python exporter writes now (ModelProto `domain`, `model_version` and `doc_string` besides the
+/// `rsu.*` keys) loads in both backends, and with the committed model's weights gives its actions.
+#[test]
+fn a_fresh_export_with_the_onnx_model_fields_loads_in_both_backends() {
+    let root = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
+    let python = root.join(".venv/bin/python");
+    assert!(python.is_file(), "{} is missing: run scripts/setup.sh", python.display());
+    let dir = std::env::temp_dir().join(format!("rsu-cli-fresh-export-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let fresh = dir.join("fresh.onnx");
+    let output = std::process::Command::new(&python)
+        .args(["-m", "model_export.export", "--checkpoint", "onnx/pareto.onnx", "--out"])
+        .arg(&fresh)
+        .arg("--golden-scenes")
+        .arg(dir.join("absent.json"))
+        .arg("--golden-out")
+        .arg(dir.join("outputs.json"))
+        .env("PYTHONPATH", root.join("model-export")) // this checkout's exporter, whatever .venv has installed
+        .current_dir(root)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "export: {}", String::from_utf8_lossy(&output.stderr));
+    let bytes = std::fs::read(&fresh).unwrap();
+    let has = |needle: &[u8]| bytes.windows(needle.len()).any(|w| w == needle);
+    assert!(has(b"Tensor contract version 1") && has(b"R_omega = omega * R_eff"), "no doc_string in the export");
+    let committed = root.join("onnx/pareto.onnx");
+    for backend in ["native", "tract"] {
+        let (new, old) = (infer_json(&fresh, backend), infer_json(&committed, backend));
+        assert_eq!(new["actions"], old["actions"], "{backend}");
+        assert!(new["actions"].as_array().is_some_and(|a| !a.is_empty()), "{backend}: {new}");
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
