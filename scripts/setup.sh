@@ -10,6 +10,8 @@ command -v qemu-aarch64 >/dev/null || need_apt+=(qemu-user)
 command -v aarch64-linux-gnu-gcc >/dev/null || need_apt+=(gcc-aarch64-linux-gnu libc6-dev-arm64-cross)
 # qemu-system-arm runs the Cortex-M7 firmware image (mps2-an500) to measure its peak stack.
 command -v qemu-system-arm >/dev/null || need_apt+=(qemu-system-arm)
+# Xvfb gives sumo-gui a display in the test of the env's render_mode="human" (skipped without one).
+command -v Xvfb >/dev/null || need_apt+=(xvfb)
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "== apt: ${need_apt[*]}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
@@ -25,14 +27,15 @@ if [ ! -x .venv/bin/python ]; then
   echo "== venv: .venv"
   python3 -m venv .venv
 fi
-# SUMO (netconvert, sumo) comes from the eclipse-sumo package, pinned; the harness finds it in .venv/bin.
-SUMO_PIN="eclipse-sumo==1.28.0"
+# SUMO (netconvert, sumo, sumo-gui) comes from the eclipse-sumo package, pinned as model-export's `sumo` extra;
+# the harness finds it in .venv/bin. `test` adds pytest and MO-Gymnasium, `lint` ruff and mypy.
+EXTRAS="sumo,test,lint,bench"
 # The stamp skips the (large) torch install when the pinned requirements have not changed.
 stamp=.venv/.setup.stamp
-want=$(cat model-export/pyproject.toml <(echo "$SUMO_PIN") | sha256sum | cut -d' ' -f1)
+want=$(cat model-export/pyproject.toml <(echo "$EXTRAS") | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  echo "== pip: model-export and its pinned dependencies, $SUMO_PIN"
-  .venv/bin/pip install -q --disable-pip-version-check -e 'model-export[test,bench]' "$SUMO_PIN"
+  echo "== pip: model-export[$EXTRAS] and its pinned dependencies"
+  .venv/bin/pip install -q --disable-pip-version-check -e "model-export[$EXTRAS]"
   echo "$want" > "$stamp"
 fi
 # The packed trunk's C++ half, compiled once into torch's extension cache (~30 s; a no-op when unchanged).

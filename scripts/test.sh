@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Every test of the project: formatting and lints, the Rust workspace (unit, property and golden tests),
-# the Python package, the ARM builds (thumbv7em image, aarch64 tests under qemu-user), and a bounded
-# fuzz run of each cargo-fuzz target (FUZZ_SECONDS, default 60).
+# Every test of the project: formatting and lints (Rust; ruff and mypy on the Python package), the Rust
+# workspace (unit, property and golden tests), the Python package, the ARM builds (thumbv7em image, aarch64
+# tests under qemu-user), and a bounded fuzz run of each cargo-fuzz target (FUZZ_SECONDS, default 60).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -15,6 +15,8 @@ scripts/setup.sh
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
+echo "== ruff and mypy (model-export; configured in its pyproject.toml)"
+(cd model-export && ../.venv/bin/ruff check model_export tests && ../.venv/bin/mypy)
 echo "== cargo clippy (all targets, all features, -D warnings)"
 cargo clippy --workspace --all-targets --all-features -- -D warnings
 echo "== cargo test --workspace"

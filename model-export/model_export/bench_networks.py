@@ -43,7 +43,9 @@ def _graph(rng: np.random.Generator, lanes: np.ndarray, electric: np.ndarray, cr
         for i in range(n):
             for j in range(i + 1, n):
                 if lanes[i] == lanes[j]:
-                    src.append(i), dst.append(j), rel.append(0)
+                    src.append(i)
+                    dst.append(j)
+                    rel.append(0)
     candidates = [(i, j) for i in range(n) for j in range(i + 1, n) if lanes[i] != lanes[j]]
     chosen = rng.choice(len(candidates), size=min(crossing_pairs, len(candidates)), replace=False)
     for c in chosen:
@@ -120,7 +122,7 @@ def sampled_updates(graphs: Sequence[CompactGraph], next_graphs: Sequence[Compac
 
 
 def bench(name: str, graphs: Sequence[CompactGraph], next_graphs: Sequence[CompactGraph],
-          repeats: int, learners: int) -> dict[str, tuple[float, float]]:
+          repeats: int, learners: int) -> dict[str, tuple[float, ...]]:
     """The trainer's own update (`TD3.update`) on one fixed batch; the policy delay is steered by the counter."""
     agent = TD3(TD3Config(batch_size=len(graphs)), seed=0)
     rng = torch.Generator().manual_seed(0)
@@ -139,7 +141,7 @@ def bench(name: str, graphs: Sequence[CompactGraph], next_graphs: Sequence[Compa
             agent.update(batch)
         return step
 
-    rows = {
+    rows: dict[str, tuple[float, ...]] = {
         "pack (256 graphs)": timing_ms(lambda: pack(graphs), repeats),
         "actor forward (no grad)": timing_ms(actor_forward, repeats),
         "  TD target (actor' + critic' fwd)": timing_ms(lambda: agent.td_target(batch), repeats),

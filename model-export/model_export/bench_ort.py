@@ -78,7 +78,7 @@ def record(harness: str, out: Path) -> None:
     for name, graphs in runs.items():
         for t, g in graphs:
             by_n[name][g.num_nodes].append((t, g))
-    scenes = []
+    scenes: list[dict[str, Any]] = []
     for n in range(1, contract.N_MAX + 1):
         source = "free flow" if len(by_n["free flow"][n]) >= FREE_FLOW_MIN_STEPS else "held"
         candidates = sorted(by_n[source][n], key=lambda tg: (tg[1].num_edges, tg[0]))
@@ -99,7 +99,8 @@ def record(harness: str, out: Path) -> None:
     counts = {name: dict(sorted(Counter(g.num_nodes for _, g in graphs).items())) for name, graphs in runs.items()}
     doc = {
         "about": "Paper-scenario graphs recorded by `python -m model_export.bench_ort record` (see its docstring): "
-                 "one per vehicle count, the median-edge-count step; edges are [source, target, relation, 1/d, chi/pi].",
+                 "one per vehicle count, the median-edge-count step; edges are [source, target, relation, 1/d, "
+                 "chi/pi].",
         "steps_per_vehicle_count": counts,
         "scenes": scenes,
     }
@@ -112,7 +113,7 @@ def complete_edges(nodes: np.ndarray) -> list[tuple[int, int, int, float, float]
     """Every ordered pair j → i, i ≠ j: kind (i + j) mod 2 (0 same lane, 1 crossing), relation
     4·kind + 2·k_j + k_i, features [1/(1 + 7.5·|i − j|), (j − i)/n]; sorted by (target, relation, source)."""
     n = nodes.shape[0]
-    k = [int(round(float(x))) for x in nodes[:, 3]]
+    k = [round(float(x)) for x in nodes[:, 3]]
     edges = []
     for i in range(n):
         row = []
@@ -206,8 +207,8 @@ def report(criterion: Path, native: Path, ort_rows: Path) -> None:
                 continue
             print(f"| {backend} | {kind} | {n} | {row['edges']} | {row['pairs']} | {t * 1e6:.1f} µs | "
                   f"{row['flops'] / 1e6:.3f} | {row['flops'] / t / 1e9:.2f} | {t / row['bound_seconds']:.1f} |")
-    sweep = [(n, _criterion_median(criterion, "per_step_recorded", f"native/{n}")) for n in range(1, 33)]
-    sweep = [(n, t) for n, t in sweep if t is not None]
+    medians = [(n, _criterion_median(criterion, "per_step_recorded", f"native/{n}")) for n in range(1, 33)]
+    sweep = [(n, t) for n, t in medians if t is not None]
     if sweep:
         print()
         print("per-step native inference, recorded scenes: " + ", ".join(f"{n}: {t * 1e6:.1f}" for n, t in sweep)

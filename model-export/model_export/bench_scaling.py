@@ -94,7 +94,7 @@ def _ticks(high: float) -> list[float]:
         if high / (step * factor) <= 6:
             step *= factor
             break
-    return [step * i for i in range(int(math.ceil(high / step)) + 1)]
+    return [step * i for i in range(math.ceil(high / step) + 1)]
 
 
 def _panel(x0: float, title: str, x_label: str, y_label: str, series: list[tuple[str, list[tuple[float, float]]]],

@@ -44,12 +44,12 @@ def interval(values: Sequence[float | None]) -> dict[str, float | int | None] | 
     (a measure of no trips: nothing finished in the run)."""
     if not values or any(v is None for v in values):
         return None
-    values = [float(v) for v in values if v is not None]
-    n = len(values)
-    mean = sum(values) / n
+    numbers = [float(v) for v in values if v is not None]
+    n = len(numbers)
+    mean = sum(numbers) / n
     if n < 2 or n - 1 not in T95:
         return {"mean": mean, "half_width": None, "n": n}
-    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    sd = math.sqrt(sum((v - mean) ** 2 for v in numbers) / (n - 1))
     return {"mean": mean, "half_width": T95[n - 1] * sd / math.sqrt(n), "n": n}
 
 

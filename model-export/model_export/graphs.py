@@ -53,9 +53,9 @@ class CompactGraph:
             raise ValueError("nodes: non-finite feature")
         if not np.isfinite(self.edges["feat"]).all():
             raise ValueError("edges: non-finite feature")
-        for field in ("src", "dst"):
-            if self.num_edges and int(self.edges[field].max()) >= self.num_nodes:
-                raise ValueError(f"edges: {field} slot {int(self.edges[field].max())} out of {self.num_nodes}")
+        for slot in ("src", "dst"):
+            if self.num_edges and int(self.edges[slot].max()) >= self.num_nodes:
+                raise ValueError(f"edges: {slot} slot {int(self.edges[slot].max())} out of {self.num_nodes}")
         if self.num_edges and int(self.edges["rel"].max()) >= contract.RELATIONS:
             raise ValueError(f"edges: relation {int(self.edges['rel'].max())} out of {contract.RELATIONS}")
         if bool((self.edges["src"] == self.edges["dst"]).any()):

@@ -130,7 +130,9 @@ def _learner_main(rank: int, control: Connection, sync: Connection, rows: torch.
                 return
             if message[0] == "add":
                 _, graph, actions, reward, omega, next_state, terminal = message
-                replay.add(last_next_state if graph is None else graph, actions, reward, omega, next_state, terminal)
+                source = last_next_state if graph is None else graph
+                assert source is not None, "the first transition a learner is sent carries its state"
+                replay.add(source, actions, reward, omega, next_state, terminal)
                 last_next_state = next_state
             elif message[0] == "update":
                 _, slots, noise, minibatch_size = message

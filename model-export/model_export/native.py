@@ -28,7 +28,7 @@ def packed_trunk() -> ModuleType:
     from torch.utils import cpp_extension
 
     try:
-        import ninja  # type: ignore[import-untyped]
+        import ninja
     except ImportError as error:
         raise NativeBuildError(f"building {SOURCE} needs the pinned ninja package (scripts/setup.sh installs it): "
                                f"{error}") from error

@@ -249,7 +249,7 @@ class ReplayBuffer:
         nodes = (np.concatenate([g.nodes for g in graphs]) if graphs
                  else np.zeros((0, contract.NODE_FEATURES), np.float32))
         edges = np.concatenate([g.edges for g in graphs]) if graphs else np.zeros(0, EDGE_DTYPE)
-        arrays = {
+        arrays: dict[str, np.ndarray] = {
             "format_version": np.array(FORMAT_VERSION),
             "capacity": np.array(self.capacity),
             "position": np.array(self._position),
@@ -270,7 +270,9 @@ class ReplayBuffer:
         fd, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as file:
-                np.savez(file, **arrays)  # uncompressed: graphs barely compress and saving must stay fast
+                # Uncompressed: graphs barely compress and saving must stay fast. (numpy's stub fears that ** could
+                # name allow_pickle; these keys are fixed above.)
+                np.savez(file, **arrays)  # type: ignore[arg-type]
                 file.flush()
                 os.fsync(file.fileno())
             os.chmod(temp_name, 0o644)  # mkstemp makes 0600; the other run files are 0644 too

@@ -14,6 +14,7 @@ from model_export import contract, native
 from model_export.graphs import EDGE_DTYPE, CompactGraph, CsrIndex, PackedBatch, SparseMap, pack
 from model_export.networks import TRUNK_PARAMETERS, Actor, GraphTrunk, TwinCritic, trunk_packed
 from model_export.scenes import Scene, load_scenes, random_scene
+from tests.transitions import grad_of
 
 GOLDEN_SCENES = Path(__file__).resolve().parents[2] / "onnx" / "golden" / "scenes.json"
 TOLERANCE = 1e-5
@@ -137,7 +138,7 @@ def test_pack_layout(rng: np.random.Generator) -> None:
     for r in range(contract.RELATIONS):
         assert np.all(batch.pair_relation.numpy()[offsets[r]:offsets[r + 1]] == r)
     # The same multiset of (src, dst, rel, feat) as the input, in global indices.
-    bases = np.cumsum([0] + counts)
+    bases = np.cumsum([0, *counts])
     expected = sorted((int(e["src"]) + bases[g], int(e["dst"]) + bases[g], int(e["rel"]), *e["feat"].tolist())
                       for g, graph in enumerate(graphs) for e in graph.edges)
     actual = sorted(zip(src.tolist(), dst.tolist(), rel.tolist(), *batch.edge_feat.numpy().T.tolist()))
@@ -209,7 +210,7 @@ def test_packed_gradients_equal_dense_gradients(rng: np.random.Generator) -> Non
 
     actor.zero_grad()
     (actor.forward_packed(pack(graphs)) * torch.cat(weights)).sum().backward()
-    packed = {name: p.grad.clone() for name, p in actor.named_parameters()}
+    packed = {name: grad_of(p).clone() for name, p in actor.named_parameters()}
 
     actor.zero_grad()
     for graph, w in zip(graphs, weights):
@@ -232,8 +233,9 @@ def _in_double(batch: PackedBatch) -> PackedBatch:
     return dataclasses.replace(
         batch, nodes=batch.nodes.double(), edge_feat=batch.edge_feat.double(), omega=batch.omega.double(),
         omega_pair=batch.omega_pair.double(), pair_inv_degree=batch.pair_inv_degree.double(),
-        **{name: sparse(getattr(batch, name))
-           for name in ("source_mean", "edge_mean", "pair_to_target", "graph_mean", "graph_broadcast")})
+        source_mean=sparse(batch.source_mean), edge_mean=sparse(batch.edge_mean),
+        pair_to_target=sparse(batch.pair_to_target), graph_mean=sparse(batch.graph_mean),
+        graph_broadcast=sparse(batch.graph_broadcast))
 
 
 @pytest.mark.parametrize("heads", [None, 2])
@@ -263,7 +265,7 @@ def test_packed_trunk_backward_is_the_true_gradient(rng: np.random.Generator, he
     assert out.shape == ((batch.num_nodes,) if heads is None else (heads, batch.num_nodes))
     out.sum().backward()
     empty = [r for r in range(contract.RELATIONS) if batch.relation_offsets[r] == batch.relation_offsets[r + 1]]
-    assert torch.all(params[names.index("conv1.relation_weight")].grad[..., empty, :, :] == 0)
+    assert torch.all(grad_of(params[names.index("conv1.relation_weight")])[..., empty, :, :] == 0)
     frozen = [p.detach() for p in params]
     assert torch.autograd.gradcheck(lambda x: run(x, *frozen), (node_input,))
 
@@ -375,7 +377,7 @@ def test_stacked_critic_is_two_independent_trunks(rng: np.random.Generator) -> N
         torch.testing.assert_close(q, alone, rtol=0, atol=1e-5)
         (weight * alone.square().sum()).backward()
         for name, stacked in critic.parameters_by_name().items():
-            torch.testing.assert_close(stacked.grad[h], trunk.get_parameter(name).grad, rtol=1e-4, atol=1e-5,
+            torch.testing.assert_close(grad_of(stacked)[h], trunk.get_parameter(name).grad, rtol=1e-4, atol=1e-5,
                                        msg=f"{name}[{h}]")
 
 

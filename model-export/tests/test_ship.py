@@ -38,7 +38,8 @@ def test_the_rule_picks_the_best_validation_hypervolume_among_the_candidates(pap
     assert len(rows) >= 3
     out = paper_run / "selection"
     assert select_checkpoint.main(["--run", str(paper_run), "--harness", str(HARNESS), "--candidates", "1",
-                                   "--seeds", "101", "102", "--duration", "10", "--omegas", "3", "--sumo", "traci"]) == 0
+                                   "--seeds", "101", "102", "--duration", "10", "--omegas", "3",
+                                   "--sumo", "traci"]) == 0
     document = json.loads((out / "selection.json").read_text())
     steps = [c["step"] for c in document["candidates"]]
     learned = [r for r in rows if int(r["updates"]) > 0]
@@ -88,8 +89,10 @@ def test_spearman() -> None:
 
 def test_interval_is_students_over_seeds() -> None:
     i = claims.interval([1.0, 2.0, 3.0])
+    assert i is not None
     assert i["mean"] == 2.0 and i["half_width"] == pytest.approx(4.303 * 1.0 / 3 ** 0.5)
-    assert claims.interval([5.0])["half_width"] is None
+    one = claims.interval([5.0])
+    assert one is not None and one["half_width"] is None
 
 
 def test_the_sweep_and_its_summary(paper_run: Path, tmp_path: Path) -> None:

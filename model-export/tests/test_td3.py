@@ -16,7 +16,7 @@ from model_export.env import scalarise
 from model_export.graphs import EDGE_DTYPE, CompactGraph
 from model_export.replay import ReplayBuffer
 from model_export.td3 import TD3, TD3Config
-from tests.transitions import fill, random_graph, small_config
+from tests.transitions import fill, grad_of, random_graph, small_config
 
 
 def parameters(module: torch.nn.Module) -> list[torch.Tensor]:
@@ -96,14 +96,14 @@ def test_flat_adam_and_clipping_are_torchs(buffer: ReplayBuffer) -> None:
         agent.critic_gradients.zero()
         (1e3 * ((q1 - target).square().mean() + (q2 - target).square().mean())).backward()  # large: clips
         for theirs, ours in zip(reference.parameters(), agent.critic.parameters(), strict=True):
-            theirs.grad = ours.grad.clone()
+            theirs.grad = grad_of(ours).clone()
         norm_before = torch.linalg.vector_norm(agent.critic_gradients.gradient).item()
         assert norm_before > agent.config.critic_grad_norm
         agent.critic_gradients.clip_norm_(agent.config.critic_grad_norm)
         torch.nn.utils.clip_grad_norm_(reference.parameters(), agent.config.critic_grad_norm)
         for theirs, ours in zip(reference.parameters(), agent.critic.parameters(), strict=True):
             torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-5, atol=1e-6)  # norm summed in another order
-            theirs.grad.copy_(ours.grad)  # the same gradient into both optimizers: the steps must be equal
+            grad_of(theirs).copy_(grad_of(ours))  # the same gradient into both optimizers: the steps must be equal
         agent.critic_optimizer.step()
         optimizer.step()
         for theirs, ours in zip(reference.parameters(), agent.critic.parameters(), strict=True):
@@ -119,7 +119,8 @@ def test_update_gradients_are_autograds_through_the_modules(buffer: ReplayBuffer
     rng = np.random.default_rng(11)
     omega = float(np.float32(0.3))
     empty = CompactGraph(np.zeros((0, contract.NODE_FEATURES), np.float32), np.zeros(0, EDGE_DTYPE), omega)
-    buffer.add(random_graph(rng, omega, nodes=3), np.full(3, 1.5, np.float32), np.array([0.5, -0.2, 0.0]), omega, empty, False)
+    buffer.add(random_graph(rng, omega, nodes=3), np.full(3, 1.5, np.float32), np.array([0.5, -0.2, 0.0]), omega,
+               empty, False)
     buffer.add(random_graph(rng, omega, nodes=2), np.full(2, -1.0, np.float32), np.array([0.1, -0.4, -10.0]), omega,
                random_graph(rng, omega), True)
     batch = buffer.batch(np.arange(len(buffer) - 20, len(buffer)))

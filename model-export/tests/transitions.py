@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+import torch
 
 from model_export import contract
 from model_export.graphs import EDGE_DTYPE, CompactGraph
@@ -32,7 +35,8 @@ def random_graph(rng: np.random.Generator, omega: float, nodes: int | None = Non
     return graph
 
 
-def fill(buffer: ReplayBuffer | ParallelLearners, rng: np.random.Generator, transitions: int, episode_length: int = 8) -> None:
+def fill(buffer: ReplayBuffer | ParallelLearners, rng: np.random.Generator, transitions: int,
+         episode_length: int = 8) -> None:
     """Episodes of chained graphs (s' of one step is s of the next), one ω per episode, stored with `add`."""
     added = 0
     while added < transitions:
@@ -50,5 +54,11 @@ def fill(buffer: ReplayBuffer | ParallelLearners, rng: np.random.Generator, tran
                 return
 
 
-def small_config(**changes: float) -> TD3Config:
+def small_config(**changes: Any) -> TD3Config:
     return TD3Config(batch_size=32, start_steps=0, **changes)
+
+
+def grad_of(parameter: torch.Tensor) -> torch.Tensor:
+    """`parameter.grad`, which the test has just filled by a backward pass."""
+    assert parameter.grad is not None
+    return parameter.grad
