@@ -14,6 +14,8 @@
 //! | [`weights`] | the actor's parameters as a postcard blob, decoded at compile time into flash |
 //! | [`model`] | the [`model::Policy`] trait and the native fixed-size RGCN actor (nalgebra, no heap) |
 //! | [`shield`] | the collision-free sanity check before an advisory leaves the RSU |
+//! | [`liveness`] | the watcher that notices a junction no longer served, and the FCFS fallback that keeps it live |
+//! | [`adversarial`] | policies a broken or hostile model could be (hold, brake, throttle, saturated noise, ω sign flip), for tests |
 //! | [`rsu`] | the 100 ms loop over an embedded-io link with an embedded-hal delay |
 //! | [`state`] | replay state that survives a restart (operator and advisory sequence numbers) |
 //! | [`link`] | an in-memory embedded-io link (benches, fuzzing, host tests) |
@@ -30,9 +32,11 @@
 #[cfg(target_endian = "big")]
 compile_error!("the wire and weight formats are little-endian; big-endian targets are not supported");
 
+pub mod adversarial;
 pub mod auth;
 pub mod graph;
 pub mod link;
+pub mod liveness;
 pub mod map;
 pub mod message;
 pub mod model;

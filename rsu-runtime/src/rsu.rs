@@ -1,6 +1,6 @@
 //! The RSU loop: one tick per 100 ms over an embedded-io byte link. Read framed reports and operator
-//! commands, authenticate them, keep the latest plausible report per vehicle, build the graph, infer,
-//! shield, write authenticated advisories.
+//! commands, authenticate them, keep the latest plausible report per vehicle, build the graph, infer, take
+//! over the vehicles the policy starves ([`crate::liveness`]), shield, write authenticated advisories.
 //!
 //! Time comes from a [`Clock`] (embedded-hal 1.0 has none) and waiting from an embedded-hal
 //! [`DelayNs`]. All state has fixed capacity: `N` controlled vehicles, `E` edges, `T` tracked vehicles.
@@ -33,6 +33,7 @@ use heapless::Vec;
 
 use crate::auth::KeySet;
 use crate::graph::{Graph, GraphError, Vehicle, select_nearest};
+use crate::liveness::{Liveness, LivenessConfig};
 use crate::map::IntersectionMap;
 use crate::message::{
     Advisory, AdvisoryKind, DecodeError, Decoded, Field, Frame, FrameAccumulator, LocalPlanningReason,
@@ -81,6 +82,8 @@ pub struct RsuConfig {
     pub max_speed_mps: f32,
     /// Positioning noise allowed on top of `max_speed_mps · Δt` in the position-jump check, m.
     pub jump_margin_m: f32,
+    /// The liveness watcher and its fallback rule ([`crate::liveness`]): on by default, whatever the policy.
+    pub liveness: LivenessConfig,
 }
 
 impl Default for RsuConfig {
@@ -96,6 +99,7 @@ impl Default for RsuConfig {
             max_clock_skew_ms: 200,
             max_speed_mps: MAX_SPEED_MPS,
             jump_margin_m: 5.0,
+            liveness: LivenessConfig::default(),
         }
     }
 }
@@ -163,6 +167,15 @@ pub struct RsuStats {
     pub held_in_junction: u64,
     /// Local-planning advisories sent.
     pub local_planning: u64,
+    /// Vehicles the liveness watcher took over from the policy ([`crate::liveness`]; each entry counted).
+    pub liveness_entries: u64,
+    /// Junction-wide stalls the watcher detected (vehicles waiting, none through the box for its bound).
+    pub liveness_junction_stalls: u64,
+    /// Proposals the liveness fallback rule wrote instead of the policy's (vehicle-steps), the shield still
+    /// filtering each.
+    pub liveness_vehicle_steps: u64,
+    /// Of `liveness_vehicle_steps`: vehicles the policy drives, told to stop at the line for a fallback one.
+    pub liveness_concerned_steps: u64,
 }
 
 /// Why [`Rsu::accept`] refused a frame. Every variant is counted in [`RsuStats`].
@@ -243,6 +256,7 @@ pub struct Rsu<'m, P, const N: usize, const E: usize, const T: usize, S = Volati
     extent_m: f32,
     policy: P,
     shield: Shield<N>,
+    liveness: Liveness<N>,
     graph: Graph<N, E>,
     config: RsuConfig,
     keys: KeySet,
@@ -289,6 +303,7 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize, S: Sta
         let reserved = sequence.saturating_add(ADVISORY_BLOCK);
         store.store(&PersistentState { operator_sequence: state.operator_sequence, advisory_sequence: reserved })?;
         let (a_min, a_max) = policy.bounds();
+        let shield = ShieldConfig::new(map.speed_limit_mps(), a_min, a_max);
         let mut presets = Vec::new();
         for &w in policies.iter().filter(|w| (0.0..=1.0).contains(*w)).take(MAX_POLICIES) {
             let _ = presets.push(w);
@@ -299,7 +314,8 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize, S: Sta
             map,
             extent_m: longest + MAP_MARGIN_M,
             policy,
-            shield: Shield::new(ShieldConfig::new(map.speed_limit_mps(), a_min, a_max)),
+            shield: Shield::new(shield),
+            liveness: Liveness::new(config.liveness, shield),
             graph: Graph::new(),
             config,
             keys,
@@ -323,6 +339,11 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize, S: Sta
     /// Counters.
     pub fn stats(&self) -> RsuStats {
         self.stats
+    }
+
+    /// The liveness watcher (its counters in detail, who is in the fallback).
+    pub fn liveness(&self) -> &Liveness<N> {
+        &self.liveness
     }
 
     /// The ω in force.
@@ -605,14 +626,22 @@ impl<'m, P: Policy<N, E>, const N: usize, const E: usize, const T: usize, S: Sta
         Ok(summary)
     }
 
-    /// Second half of a decision: infers on the graph [`Rsu::observe`] built, shields, and hands one
-    /// advisory per graph vehicle to `emit`.
+    /// Second half of a decision: infers on the graph [`Rsu::observe`] built, lets the liveness fallback
+    /// rewrite the proposals of the vehicles it has taken over, shields, and hands one advisory per graph
+    /// vehicle to `emit`.
     pub fn act<X>(&mut self, now_ms: u64, mut emit: impl FnMut(&Advisory) -> Result<(), X>) -> Result<TickSummary, X> {
         let mut summary = TickSummary { controlled: self.graph.nodes().len(), ..TickSummary::default() };
         let mut proposed = [f32::NAN; N];
         if self.policy.infer(&self.graph, &mut proposed).is_err() {
             proposed = [f32::NAN; N];
         }
+        // The fallback rewrites the proposals of the vehicles it has taken over; the shield filters them all.
+        self.liveness.apply(self.map, &self.graph, now_ms, &mut proposed);
+        let live = self.liveness.stats();
+        self.stats.liveness_entries = live.entries;
+        self.stats.liveness_junction_stalls = live.junction_stalls;
+        self.stats.liveness_vehicle_steps = live.vehicle_steps;
+        self.stats.liveness_concerned_steps = live.concerned_steps;
         let mut verdicts = [Verdict::LocalPlanning(LocalPlanningReason::OverCapacity); N];
         if self.config.shield {
             self.shield.check(self.map, &self.graph, &proposed, &mut verdicts);

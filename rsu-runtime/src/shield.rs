@@ -119,6 +119,21 @@ impl ShieldConfig {
     }
 }
 
+impl ShieldConfig {
+    /// Half-extent of the zone around a conflict point along either path, m (see the module docs).
+    pub fn zone_radius_m(&self, point: &ConflictPoint) -> f32 {
+        let base = self.conflict_radius_m;
+        if point.kind == ConflictKind::Merge {
+            // The bodies touch from `overlap` before the exit lane; after it the headway check also holds.
+            return base.max(point.overlap_m);
+        }
+        // Below 15° the formula runs away; such a "crossing" is a merge in all but name.
+        let theta = point.angle_rad.clamp(MIN_CROSSING_ANGLE_RAD, core::f32::consts::FRAC_PI_2);
+        let overlap = 0.5 * self.vehicle_width_m * (1.0 / libm::sinf(theta) + 1.0 / libm::tanf(theta));
+        base + (overlap - 0.5 * self.vehicle_width_m).max(0.0)
+    }
+}
+
 /// The shield's verdict for one vehicle slot.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Verdict {
@@ -455,48 +470,36 @@ impl<const N: usize> Shield<N> {
         deferred: &mut [bool; N],
         verdicts: &mut [Verdict; N],
     ) {
-        for _ in 0..=graph.nodes().len() {
+        let n = graph.nodes().len();
+        for _ in 0..=n {
             let mut changed = false;
+            // Every pair with a conflict point (see `first_violation`), each once; then the same-lane edges.
+            for (a, b) in (0..n).flat_map(|a| (a + 1..n).map(move |b| (a, b))) {
+                if stage[a] != Stage::Advised && stage[b] != Stage::Advised {
+                    continue;
+                }
+                let violation =
+                    self.crossing_violation(map, graph, (a, p.motion(a, stage[a])), (b, p.motion(b, stage[b])));
+                changed |= settle_pair(violation, [a, b], inside, stage, deferred, verdicts);
+            }
             for e in graph.edges() {
                 let (src, dst) = (e.source as usize, e.target as usize);
-                // Crossing edges come in both directions; check each pair once.
-                if e.relation.kind() == RelationKind::Crossing && src > dst {
+                if e.relation.kind() != RelationKind::SameLane || stage[dst] != Stage::Advised {
                     continue;
                 }
-                if stage[src] != Stage::Advised && stage[dst] != Stage::Advised {
-                    continue;
-                }
-                let violation = match e.relation.kind() {
-                    RelationKind::Crossing => self.crossing_violation(
-                        map,
-                        graph,
-                        (src, p.motion(src, stage[src])),
-                        (dst, p.motion(dst, stage[dst])),
-                    ),
-                    RelationKind::SameLane if stage[dst] == Stage::Advised => {
-                        self.headway_violation(map, graph, (src, p.motion(src, stage[src])), dst, &p.chosen[dst])
-                    }
-                    RelationKind::SameLane => None,
-                };
-                // As when deciding: a conflict far enough ahead is left to the coming checks.
-                if violation.is_some() {
-                    deferred[src] = true;
-                    deferred[dst] = true;
-                }
-                if violation.is_some_and(|step| step < GRACE_STEPS) {
-                    for s in [src, dst] {
-                        if stage[s] == Stage::Advised && !inside[s] {
-                            stage[s] = Stage::Local;
-                            verdicts[s] = Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected);
-                            changed = true;
-                        }
-                    }
-                }
+                let violation =
+                    self.headway_violation(map, graph, (src, p.motion(src, stage[src])), dst, &p.chosen[dst]);
+                changed |= settle_pair(violation, [src, dst], inside, stage, deferred, verdicts);
             }
             if !changed {
                 break;
             }
         }
+    }
+
+    /// Half-extent of the zone around a conflict point along either path, m.
+    pub fn zone_radius_m(&self, point: &ConflictPoint) -> f32 {
+        self.config.zone_radius_m(point)
     }
 
     /// The first step at which `slot` following `trajectory` would be unsafe with a neighbour as it stands
@@ -511,41 +514,30 @@ impl<const N: usize> Shield<N> {
         stage: &[Stage; N],
     ) -> Option<usize> {
         let own: Motion<'_> = (trajectory, trajectory);
-        graph
-            .edges()
-            .iter()
-            .filter_map(|e| {
-                let (src, dst) = (e.source as usize, e.target as usize);
-                match e.relation.kind() {
-                    // Both directions are in the graph: the one into this slot suffices.
-                    RelationKind::Crossing if dst == slot => {
-                        self.crossing_violation(map, graph, (slot, own), (src, p.motion(src, stage[src])))
-                    }
-                    RelationKind::SameLane if dst == slot => {
-                        self.headway_violation(map, graph, (src, p.motion(src, stage[src])), slot, trajectory)
-                    }
-                    // A follower that plans locally keeps its own gap (the vehicle's planner follows its leader).
-                    RelationKind::SameLane if src == slot && stage[dst] != Stage::Local => {
-                        let (follower, _) = p.motion(dst, stage[dst]);
-                        self.headway_violation(map, graph, (slot, own), dst, follower)
-                    }
-                    _ => None,
+        // Crossings: every other vehicle whose path has a conflict point with this one's, not only the graph's
+        // crossing edges. The graph ends a crossing relation once a rear is past the centre-line point, but at
+        // a shallow crossing the bodies overlap for a zone radius beyond it (measured in SUMO: a vehicle held at
+        // rest 1 m past such a point, hit by one the shield let go on the other path); `occupancy` already
+        // ends a vehicle's occupancy where its zone ends.
+        let crossings = (0..graph.nodes().len()).filter(|&other| other != slot).filter_map(|other| {
+            self.crossing_violation(map, graph, (slot, own), (other, p.motion(other, stage[other])))
+        });
+        let lanes = graph.edges().iter().filter_map(|e| {
+            let (src, dst) = (e.source as usize, e.target as usize);
+            match e.relation.kind() {
+                RelationKind::Crossing => None,
+                RelationKind::SameLane if dst == slot => {
+                    self.headway_violation(map, graph, (src, p.motion(src, stage[src])), slot, trajectory)
                 }
-            })
-            .min()
-    }
-
-    /// Half-extent of the zone around a conflict point along either path, m.
-    pub fn zone_radius_m(&self, point: &ConflictPoint) -> f32 {
-        let base = self.config.conflict_radius_m;
-        if point.kind == ConflictKind::Merge {
-            // The bodies touch from `overlap` before the exit lane; after it the headway check also holds.
-            return base.max(point.overlap_m);
-        }
-        // Below 15° the formula runs away; such a "crossing" is a merge in all but name.
-        let theta = point.angle_rad.clamp(MIN_CROSSING_ANGLE_RAD, core::f32::consts::FRAC_PI_2);
-        let overlap = 0.5 * self.config.vehicle_width_m * (1.0 / libm::sinf(theta) + 1.0 / libm::tanf(theta));
-        base + (overlap - 0.5 * self.config.vehicle_width_m).max(0.0)
+                // A follower that plans locally keeps its own gap (the vehicle's planner follows its leader).
+                RelationKind::SameLane if src == slot && stage[dst] != Stage::Local => {
+                    let (follower, _) = p.motion(dst, stage[dst]);
+                    self.headway_violation(map, graph, (slot, own), dst, follower)
+                }
+                _ => None,
+            }
+        });
+        crossings.chain(lanes).min()
     }
 
     /// The steps at which a vehicle moving somewhere between `slowest` and `fastest` may occupy the zone
@@ -619,6 +611,33 @@ impl<const N: usize> Shield<N> {
         let stoppable = gap + stopping(end_speed(leader_t)) - stopping(end_speed(follower_t)) >= self.config.min_gap_m;
         (!stoppable).then_some(HORIZON_STEPS + 1)
     }
+}
+
+/// `settle`'s handling of one checked pair: a conflict marks both deferred, one within the grace time sends
+/// the advised vehicles of the pair that are outside the junction to local planning. Whether any changed.
+fn settle_pair<const N: usize>(
+    violation: Option<usize>,
+    pair: [usize; 2],
+    inside: &[bool; N],
+    stage: &mut [Stage; N],
+    deferred: &mut [bool; N],
+    verdicts: &mut [Verdict; N],
+) -> bool {
+    // As when deciding: a conflict far enough ahead is left to the coming checks.
+    if violation.is_some() {
+        pair.iter().for_each(|&s| deferred[s] = true);
+    }
+    let mut changed = false;
+    if violation.is_some_and(|step| step < GRACE_STEPS) {
+        for s in pair {
+            if stage[s] == Stage::Advised && !inside[s] {
+                stage[s] = Stage::Local;
+                verdicts[s] = Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected);
+                changed = true;
+            }
+        }
+    }
+    changed
 }
 
 #[cfg(test)]

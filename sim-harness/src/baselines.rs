@@ -617,6 +617,7 @@ fn run_rsu_baseline<P: Policy<N_MAX, E_MAX>>(
         work_dir: work_dir.to_path_buf(),
         gui: false,
         coupling: Coupling::Traci,
+        liveness: true,
     };
     let result = closed_loop::run(&config, policy)?;
     let infos = scenario::read_tripinfos(&result.tripinfo)?;

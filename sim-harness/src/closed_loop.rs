@@ -3,7 +3,7 @@
 //! Each 100 ms step: SUMO's state (one junction context subscription) → one `VehicleReport` per vehicle,
 //! encoded as a COBS/postcard frame tagged with the vehicle's own key, decoded and authenticated by the RSU's
 //! own decoder and checks (keys derived from the run seed at the start of the run, never stored) → graph → policy (native or tract)
-//! → shield → accelerations applied with speed mode 32 and `setSpeed(v + a·dt)`. Vehicles advised to plan
+//! → liveness fallback → shield → accelerations applied with speed mode 32 and `setSpeed(v + a·dt)`. Vehicles advised to plan
 //! locally, or beyond the RSU's capacity, get SUMO's own safe driving back (speed mode 31, speed released).
 //! The step's reward terms and every trip's travel time and CO₂ are recorded through [`crate::metrics`].
 //!
@@ -72,6 +72,9 @@ pub struct LoopConfig {
     pub gui: bool,
     /// How the loop talks to SUMO.
     pub coupling: Coupling,
+    /// The RSU's liveness watcher and fallback (`rsu_runtime::liveness`). Off only to measure what a policy
+    /// does alone (`run --liveness off`).
+    pub liveness: bool,
 }
 
 /// Why [`Coupling::Libsumo`] fails in a build without the `libsumo` feature.
@@ -163,6 +166,8 @@ pub struct RunResult {
     pub steps: usize,
     /// Collision events.
     pub collisions: usize,
+    /// Vehicles the scenario planned (the offered demand; SUMO-drawn demand: 0, unknown).
+    pub planned: usize,
     /// Planned vehicles that entered the network.
     pub departed: usize,
     /// Completed trips (collided vehicles excluded).
@@ -203,6 +208,16 @@ pub struct RunResult {
     pub held_in_junction: u64,
     /// Local-planning advisories sent.
     pub local_planning: u64,
+    /// The liveness watcher was on.
+    pub liveness: bool,
+    /// Vehicles the liveness watcher took over from the policy (each entry counted).
+    pub liveness_entries: u64,
+    /// Junction-wide stalls the watcher detected.
+    pub liveness_junction_stalls: u64,
+    /// Proposals the liveness fallback wrote instead of the policy's (vehicle-steps).
+    pub liveness_vehicle_steps: u64,
+    /// Of `liveness_vehicle_steps`: policy-driven vehicles told to stop at the line for a fallback vehicle.
+    pub liveness_concerned_steps: u64,
 }
 
 impl RunResult {
@@ -377,7 +392,8 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
 impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     fn start(prepared: &'s Prepared, config: &LoopConfig, policy: P) -> Result<Self, String> {
         let link = Link::start(prepared)?;
-        let rsu_config = RsuConfig { omega: config.omega, shield: config.shield, ..RsuConfig::default() };
+        let mut rsu_config = RsuConfig { omega: config.omega, shield: config.shield, ..RsuConfig::default() };
+        rsu_config.liveness.enabled = config.liveness;
         let keys = run_keys(config.seed);
         let rsu = Box::new(Rsu::new(prepared.map(), policy, rsu_config, &[], keys.clone()));
         Ok(Self {
@@ -400,6 +416,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 shield: config.shield,
                 steps: 0,
                 collisions: 0,
+                planned: prepared.plan.len(),
                 departed: 0,
                 trips: Vec::new(),
                 step_records: Vec::new(),
@@ -417,6 +434,11 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 deferred: 0,
                 held_in_junction: 0,
                 local_planning: 0,
+                liveness: config.liveness,
+                liveness_entries: 0,
+                liveness_junction_stalls: 0,
+                liveness_vehicle_steps: 0,
+                liveness_concerned_steps: 0,
             },
             started: std::time::Instant::now(),
         })
@@ -668,6 +690,10 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         (self.result.advised, self.result.substituted, self.result.local_planning) =
             (stats.advised, stats.substituted, stats.local_planning);
         (self.result.deferred, self.result.held_in_junction) = (stats.deferred, stats.held_in_junction);
+        self.result.liveness_entries = stats.liveness_entries;
+        self.result.liveness_junction_stalls = stats.liveness_junction_stalls;
+        self.result.liveness_vehicle_steps = stats.liveness_vehicle_steps;
+        self.result.liveness_concerned_steps = stats.liveness_concerned_steps;
         self.result.auth_failures = stats.rejected_unauthenticated
             + stats.rejected_tampered
             + stats.rejected_wrong_key

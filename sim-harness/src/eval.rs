@@ -647,6 +647,7 @@ where
                             work_dir: work_dir.clone(),
                             gui: config.gui,
                             coupling: config.coupling,
+                            liveness: true,
                         };
                         let plan = scenario::plan(&spec, job.key.seed)?;
                         let routes: HashMap<String, u8> = plan.into_iter().map(|v| (v.id, v.path)).collect();

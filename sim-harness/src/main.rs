@@ -15,6 +15,7 @@ use std::process::ExitCode;
 use std::sync::Mutex;
 
 use clap::{Parser, Subcommand, ValueEnum};
+use rsu_runtime::adversarial::{Adversary, OmegaFlip};
 use rsu_runtime::graph::{E_MAX, Graph, N_MAX};
 use rsu_runtime::map::{ConflictKind, IntersectionMap};
 use rsu_runtime::model::{NativeActor, Policy};
@@ -83,6 +84,45 @@ impl SumoCoupling {
         match self {
             SumoCoupling::Traci => Coupling::Traci,
             SumoCoupling::Libsumo => Coupling::Libsumo,
+        }
+    }
+}
+
+/// `run --adversary` (`rsu_runtime::adversarial`).
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+enum AdversaryArg {
+    /// Always 0 m/s².
+    Hold,
+    /// Always the lower bound (−5 m/s²).
+    Brake,
+    /// Always the upper bound (5 m/s²).
+    Throttle,
+    /// The lower or the upper bound at random per vehicle and step (seeded by `--seed`).
+    Noise,
+    /// The model's proposals, negated when ω ≥ 0.5.
+    OmegaFlip,
+}
+
+impl AdversaryArg {
+    fn name(self) -> &'static str {
+        match self {
+            AdversaryArg::Hold => "hold",
+            AdversaryArg::Brake => "brake",
+            AdversaryArg::Throttle => "throttle",
+            AdversaryArg::Noise => "noise",
+            AdversaryArg::OmegaFlip => "omega-flip",
+        }
+    }
+
+    /// The policy `run` drives: an adversary, or `model` flipped.
+    fn policy(self, model: AnyPolicy<'_>, seed: u64) -> AnyPolicy<'_> {
+        let adversary = |a| AnyPolicy::Adversary(a);
+        match self {
+            AdversaryArg::Hold => adversary(Adversary::hold()),
+            AdversaryArg::Brake => adversary(Adversary::brake()),
+            AdversaryArg::Throttle => adversary(Adversary::throttle()),
+            AdversaryArg::Noise => adversary(Adversary::noise(seed)),
+            AdversaryArg::OmegaFlip => AnyPolicy::Flipped(Box::new(OmegaFlip::new(model))),
         }
     }
 }
@@ -243,6 +283,10 @@ impl LoadedPolicy {
 enum AnyPolicy<'w> {
     Native(Box<NativeActor<'w, N_MAX>>),
     Tract(Box<TractPolicy>),
+    /// `run --adversary hold|brake|throttle|noise`.
+    Adversary(Adversary),
+    /// `run --adversary omega-flip`.
+    Flipped(Box<OmegaFlip<AnyPolicy<'w>>>),
 }
 
 impl<const E: usize> Policy<N_MAX, E> for AnyPolicy<'_> {
@@ -255,6 +299,11 @@ impl<const E: usize> Policy<N_MAX, E> for AnyPolicy<'_> {
                 Ok(())
             }
             AnyPolicy::Tract(policy) => policy.infer(graph, out).map_err(|e| format!("tract: {e:#}")),
+            AnyPolicy::Adversary(policy) => {
+                let Ok(()) = policy.infer(graph, out);
+                Ok(())
+            }
+            AnyPolicy::Flipped(policy) => policy.infer(graph, out),
         }
     }
 
@@ -262,6 +311,8 @@ impl<const E: usize> Policy<N_MAX, E> for AnyPolicy<'_> {
         match self {
             AnyPolicy::Native(actor) => Policy::<N_MAX, E>::bounds(&**actor),
             AnyPolicy::Tract(policy) => Policy::<N_MAX, E>::bounds(&**policy),
+            AnyPolicy::Adversary(policy) => Policy::<N_MAX, E>::bounds(policy),
+            AnyPolicy::Flipped(policy) => Policy::<N_MAX, E>::bounds(&**policy),
         }
     }
 }
@@ -294,6 +345,13 @@ enum Command {
         /// Output folder.
         #[arg(long, default_value = "results/run")]
         out: PathBuf,
+        /// The RSU's liveness watcher and fallback (`off`: what the policy does alone).
+        #[arg(long, value_enum, default_value_t = OnOff::On)]
+        liveness: OnOff,
+        /// Run an adversarial policy instead of the model (`hold`, `brake`, `throttle`, `noise`: they ignore
+        /// `--model`), or the model with its sign flipped from ω 0.5 on (`omega-flip`).
+        #[arg(long, value_enum)]
+        adversary: Option<AdversaryArg>,
     },
     /// Print a policy's actions for one recorded scene (`{"omega": w, "reports": [...]}`) as JSON.
     Infer {
@@ -481,7 +539,7 @@ fn run(cli: Cli) -> Result<(), String> {
             write_atomically(&out, json.as_bytes()).map_err(|e| format!("writing {}: {e}", out.display()))?;
             eprintln!("wrote {} scenes to {}", golden.scenes.len(), out.display());
         }
-        Command::Run { sim, omega, out } => {
+        Command::Run { sim, omega, out, liveness, adversary } => {
             if !(0.0..=1.0).contains(&omega) {
                 return Err(format!("--omega must lie in [0, 1], got {omega}"));
             }
@@ -498,12 +556,18 @@ fn run(cli: Cli) -> Result<(), String> {
                 work_dir: out.join("sumo"),
                 gui: sim.gui,
                 coupling: sim.coupling(),
+                liveness: liveness == OnOff::On,
             };
             let policy = load_policy(&sim.model, sim.backend, Some(sim.scenario))?;
-            let result = closed_loop::run(&config, policy.instance()?)
+            let instance = policy.instance()?;
+            let instance = match adversary {
+                Some(adversary) => adversary.policy(instance, sim.seed),
+                None => instance,
+            };
+            let result = closed_loop::run(&config, instance)
                 .map_err(|e| format!("run at ω {omega} (seed {}, {} veh/h): {e}", sim.seed, sim.demand))?;
             let demand = (sim.scenario == ScenarioName::Paper).then_some(sim.demand);
-            write_run(&out, &result, demand)?;
+            write_run(&out, &result, demand, adversary.map(AdversaryArg::name))?;
             if let Some(t) = result.stalled_at_s {
                 eprintln!(
                     "sim-harness: warning: the run stalled at t = {t:.1} s: no trip finished for {} s with {} vehicles \
@@ -514,15 +578,18 @@ fn run(cli: Cli) -> Result<(), String> {
                 );
             }
             println!(
-                "{} steps in {:.1} s ({:.0} steps/s); {} trips, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions; wrote {}",
+                "{} steps in {:.1} s ({:.0} steps/s); {} planned, {} departed, {} trips, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions, {} liveness fallbacks; wrote {}",
                 result.steps,
                 result.wall_s,
                 result.steps as f64 / result.wall_s.max(1e-9),
+                result.planned,
+                result.departed,
                 result.trips.len(),
                 fmt_opt(result.mean_travel_time_s(), "s"),
                 fmt_opt(result.co2_per_petrol_trip_g(), "g"),
                 fmt_opt(result.fairness_gap_s(), "s"),
                 result.collisions,
+                result.liveness_entries,
                 out.display()
             );
         }
@@ -912,7 +979,12 @@ fn fmt_opt(value: Option<f64>, unit: &str) -> String {
 /// colliding vehicle over the 3 s before; only the header without a collision), stall.csv (every vehicle
 /// in the network when the run stalled, if it did) and stall_history.csv (every decision from
 /// [`closed_loop::STALL_LEAD_S`] before the last finished trip up to the stall), each atomically.
-fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Option<f64>) -> Result<(), String> {
+fn write_run(
+    out: &std::path::Path,
+    r: &closed_loop::RunResult,
+    demand_veh_h: Option<f64>,
+    adversary: Option<&str>,
+) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let summary = serde_json::json!({
         "omega": r.omega,
@@ -922,6 +994,8 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
         "wall_s": r.wall_s,
         "collisions": r.collisions,
         "stalled_at_s": r.stalled_at_s,
+        "adversary": adversary,
+        "planned": r.planned,
         "departed": r.departed,
         "trips": r.trips.len(),
         "mean_travel_time_s": r.mean_travel_time_s(),
@@ -933,6 +1007,13 @@ fn write_run(out: &std::path::Path, r: &closed_loop::RunResult, demand_veh_h: Op
             "deferred_by_the_shield": r.deferred,
             "held_in_junction_by_the_shield": r.held_in_junction,
             "local_planning": r.local_planning,
+        },
+        "liveness": {
+            "enabled": r.liveness,
+            "fallback_entries": r.liveness_entries,
+            "junction_stalls": r.liveness_junction_stalls,
+            "fallback_vehicle_steps": r.liveness_vehicle_steps,
+            "concerned_vehicle_steps": r.liveness_concerned_steps,
         },
         "mean_reward": {
             "efficiency": mean(r.step_records.iter().map(|s| s.reward.efficiency)),

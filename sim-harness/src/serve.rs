@@ -242,6 +242,7 @@ impl<R: Read, W: Write> Server<'_, R, W> {
             work_dir: self.options.work_dir.clone(),
             gui: false,
             coupling: self.options.coupling,
+            liveness: true,
         })
     }
 

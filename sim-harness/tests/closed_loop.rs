@@ -25,6 +25,7 @@ fn closed_loop_agrees_with_sumo_tripinfo() {
         work_dir: dir.clone(),
         gui: false,
         coupling: Coupling::Traci,
+        liveness: true,
     };
     let result = run(&config, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
     assert_eq!(result.steps, 1200);
@@ -79,6 +80,7 @@ fn shield_off_is_reported_and_runs() {
         work_dir: dir.clone(),
         gui: false,
         coupling: Coupling::Traci,
+        liveness: true,
     };
     let result = run(&config, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
     assert!(!result.shield);
@@ -114,6 +116,7 @@ fn a_collision_ends_a_reference_episode_and_a_learners_episode() {
             work_dir: dir.clone(),
             gui: false,
             coupling: Coupling::Traci,
+            liveness: true,
         };
         let result = run(&config, FullThrottle).expect("closed loop runs");
         if result.collisions > 0 {
@@ -164,7 +167,8 @@ impl<const N: usize, const E: usize> rsu_runtime::model::Policy<N, E> for FullBr
 #[test]
 fn a_run_in_which_no_trip_finishes_is_reported_as_stalled_with_every_vehicle_in_it() {
     use sim_harness::closed_loop::STALL_AFTER_S;
-    let config = |name: &str| LoopConfig {
+    // The liveness fallback off: it exists to end such stalls (tests/liveness.rs), this test is of the report.
+    let config = |name: &str, liveness: bool| LoopConfig {
         spec: ScenarioSpec::paper().with_duration_s(200.0),
         seed: 2,
         omega: 0.5,
@@ -172,8 +176,9 @@ fn a_run_in_which_no_trip_finishes_is_reported_as_stalled_with_every_vehicle_in_
         work_dir: work_dir(name),
         gui: false,
         coupling: Coupling::Traci,
+        liveness,
     };
-    let parked = config("stall");
+    let parked = config("stall", false);
     let result = run(&parked, FullBrake).expect("closed loop runs");
     assert!(result.trips.is_empty(), "{} trips finished at full braking", result.trips.len());
     let stalled_at = result.stalled_at_s.expect("a run where nobody arrives is a stall");
@@ -194,7 +199,7 @@ fn a_run_in_which_no_trip_finishes_is_reported_as_stalled_with_every_vehicle_in_
         last_decision.iter().zip(&result.stall_forensics).all(|(a, b)| a.vehicle == b.vehicle && a.time_s == b.time_s)
     );
     // The same demand under the shipped policy flows: no stall.
-    let flowing = config("no-stall");
+    let flowing = config("no-stall", true);
     let result = run(&flowing, NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())).expect("closed loop runs");
     assert!(!result.trips.is_empty());
     assert_eq!(result.stalled_at_s, None);

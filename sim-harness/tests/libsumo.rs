@@ -35,6 +35,7 @@ fn config(name: &str, shield: bool, duration_s: f64, coupling: Coupling) -> Loop
         work_dir: work_dir(name),
         gui: false,
         coupling,
+        liveness: true,
     }
 }
 

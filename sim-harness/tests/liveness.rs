@@ -1,0 +1,78 @@
+//! The RSU's liveness fallback in real SUMO: adversarial policies (`rsu_runtime::adversarial`) at the paper's
+//! 1200 veh/h with the shield on neither collide nor stall, and serve the demand.
+//!
+//! "Served" here: of the vehicles planned to depart at least [`END_MARGIN_S`] before the run ends (so that
+//! they had the time a trip takes even on a free road), the share that finished its trip. The 1800 s figures,
+//! at 1200 and 2400 veh/h, come from `sim-harness run --adversary NAME` (docs/liveness.md).
+
+use rsu_runtime::adversarial::{Adversary, OmegaFlip};
+use rsu_runtime::graph::{E_MAX, N_MAX};
+use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor, Policy};
+use sim_harness::closed_loop::{Coupling, LoopConfig, RunResult, run};
+use sim_harness::scenario::{ScenarioSpec, plan};
+
+/// Simulated seconds of each run.
+const DURATION_S: f64 = 300.0;
+/// Vehicles planned later than this before the end are not counted as offered, s.
+const END_MARGIN_S: f64 = 60.0;
+
+fn config(name: &str) -> LoopConfig {
+    let work_dir = std::env::temp_dir().join(format!("rsu-liveness-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&work_dir);
+    LoopConfig {
+        spec: ScenarioSpec::paper().with_duration_s(DURATION_S),
+        seed: 11,
+        omega: 0.5,
+        shield: true,
+        work_dir,
+        gui: false,
+        coupling: Coupling::Traci,
+        liveness: true,
+    }
+}
+
+/// Runs `policy`, checks 0 collisions, no stall and ≥ 95 % served; returns the result.
+fn served_by<P: Policy<N_MAX, E_MAX>>(name: &str, policy: P) -> RunResult {
+    let config = config(name);
+    let result = run(&config, policy).expect("closed loop runs");
+    let planned = plan(&config.spec, config.seed).unwrap();
+    let cutoff = DURATION_S - END_MARGIN_S;
+    let offered = planned.iter().filter(|v| v.depart_s() <= cutoff).count();
+    let served = result.trips.iter().filter(|t| t.planned_depart_s <= cutoff).count();
+    let share = served as f64 / offered as f64;
+    eprintln!(
+        "{name}: {} planned, {} departed, {} trips; {served} of {offered} offered by t = {cutoff} s served ({:.1} %); \
+         {} fallback entries, {} junction stalls, {} fallback vehicle-steps",
+        result.planned,
+        result.departed,
+        result.trips.len(),
+        100.0 * share,
+        result.liveness_entries,
+        result.liveness_junction_stalls,
+        result.liveness_vehicle_steps,
+    );
+    assert_eq!(result.collisions, 0, "{name}: collisions");
+    assert_eq!(result.stalled_at_s, None, "{name}: stalled");
+    assert!(share >= 0.95, "{name}: only {served} of {offered} served");
+    assert!(result.liveness);
+    let _ = std::fs::remove_dir_all(&config.work_dir);
+    result
+}
+
+#[test]
+fn a_policy_that_always_brakes_is_overridden_and_the_demand_served() {
+    let result = served_by("brake", Adversary::brake());
+    // Every trip needed the fallback: the policy never moves anybody.
+    assert!(result.liveness_entries >= result.trips.len() as u64, "{} entries", result.liveness_entries);
+}
+
+#[test]
+fn a_policy_that_always_holds_its_speed_is_served() {
+    let result = served_by("hold", Adversary::hold());
+    assert!(result.liveness_entries > 0, "the shield's braking leaves some vehicles at rest for good");
+}
+
+#[test]
+fn the_shipped_actor_flipped_from_omega_one_half_is_served() {
+    served_by("omega-flip", OmegaFlip::new(NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())));
+}
