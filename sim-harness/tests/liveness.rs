@@ -5,6 +5,8 @@
 //! they had the time a trip takes even on a free road), the share that finished its trip. The 1800 s figures,
 //! at 1200 and 2400 veh/h, come from `sim-harness run --adversary NAME` (docs/liveness.md).
 
+mod common;
+
 use rsu_runtime::adversarial::{Adversary, OmegaFlip};
 use rsu_runtime::graph::{E_MAX, N_MAX};
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor, Policy};
@@ -75,4 +77,38 @@ fn a_policy_that_always_holds_its_speed_is_served() {
 #[test]
 fn the_shipped_actor_flipped_from_omega_one_half_is_served() {
     served_by("omega-flip", OmegaFlip::new(NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view())));
+}
+
+/// `run --adversary` and `--liveness` through the binary: the model file's loader (native) under the flip, and
+/// the counters in run.json.
+#[test]
+fn run_json_counts_the_fallback_and_says_which_adversary_ran() {
+    let dir = std::env::temp_dir().join(format!("rsu-liveness-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let read = |name: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join(name).join("run.json")).unwrap()).unwrap()
+    };
+    for (name, args) in [
+        ("brake", &["--adversary", "brake"][..]),
+        ("brake-off", &["--adversary", "brake", "--liveness", "off"][..]),
+        ("flip", &["--adversary", "omega-flip", "--omega", "0.7"][..]),
+    ] {
+        let out = dir.join(name);
+        let mut all = vec!["run", "--duration", "60", "--seed", "11", "--out", out.to_str().unwrap()];
+        all.extend_from_slice(args);
+        let (code, text) = common::harness(&all);
+        assert_eq!(code, 0, "{name}: {text}");
+    }
+    let (on, off, flip) = (read("brake"), read("brake-off"), read("flip"));
+    assert_eq!(on["adversary"], "brake");
+    assert_eq!(on["liveness"]["enabled"], true);
+    assert!(on["liveness"]["fallback_entries"].as_u64().unwrap() > 0, "{on}");
+    assert!(on["trips"].as_u64().unwrap() > 0, "{on}");
+    assert!(on["planned"].as_u64().unwrap() >= on["departed"].as_u64().unwrap());
+    assert_eq!(off["liveness"]["enabled"], false);
+    assert_eq!(off["liveness"]["fallback_entries"], 0);
+    assert_eq!(off["trips"], 0, "always braking, nobody arrives without the fallback");
+    assert_eq!(flip["adversary"], "omega-flip");
+    assert_eq!(flip["collisions"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
 }
