@@ -617,6 +617,8 @@ fn run_rsu_baseline<P: Policy<N_MAX, E_MAX>>(
         work_dir: work_dir.to_path_buf(),
         gui: false,
         coupling: Coupling::Traci,
+        // The RSU as deployed: its liveness fallback is part of it (a baseline that never starves a vehicle
+        // is left alone by it).
         liveness: true,
     };
     let result = closed_loop::run(&config, policy)?;
