@@ -9,12 +9,12 @@
 //!   right angle and grows fast for shallow crossings, so the radius grows by the difference; or
 //! - **headway:** a follower would come closer than `min_gap` to its leader's rear on a shared lane.
 //!
-//! The pairs to check come from the graph's edges (same lane; merging before the leader has merged), except
-//! that every pair on crossing paths is checked from the map: the graph's crossing edge ends once a rear is
-//! past the centre-line point, but the zone, and the body, reach `radius` further (measured in SUMO: a
-//! left-turner standing with its rear 1.3 m past the point of a 62° crossing, no longer linked to the
-//! crossing left-turner waiting at the stop line, which was let start into its tail). A pair of which one is
-//! out of the zone constrains nothing, so the pairs the graph lacks only count while a body is still in it.
+//! Conflict zones are checked for every pair of vehicles whose paths have a conflict point, from the map, not
+//! only for the graph's crossing edges: the graph ends a crossing relation once a rear is past the centre-line
+//! point, but the zone, and the body, reach `radius` further (measured in SUMO: a left-turner standing with its
+//! rear 1.3 m past the point of a 62° crossing, no longer linked to the crossing left-turner waiting at its stop
+//! line, which was let start into its tail). A pair of which one is out of the zone constrains nothing.
+//! Headways come from the graph's same-lane edges.
 //!
 //! The shield corrects rather than only vetoes. Vehicles are decided one at a time, the one furthest along
 //! its path first (inside the junction before those still approaching it): each gets the policy's proposal
@@ -78,18 +78,6 @@ const CONTINUATION_TOLERANCE_M: f32 = 2.0;
 /// Below this speed a vehicle gaining speed in the box is still crawling, m/s (see `stalls_in_the_box`).
 const CRAWL_MPS: f32 = 1.0;
 
-/// Whether the paths of `a` and `b` cross (rather than merge or share an approach): such a pair is checked
-/// against its conflict zone for as long as the zone is ahead of or under either of them, whether or not the
-/// graph still links the two. The graph's crossing edge ends once a rear has passed the centre-line point
-/// (`graph::relation_kind`), while a body of width `W` still overlaps the other lane for `zone_radius_m` past
-/// it: measured in SUMO, a left-turner standing with its rear 1.3 m past the point of a 62° crossing was no
-/// longer linked to the crossing left-turner behind it, which the shield then let start into its tail.
-/// Merges keep the graph's rule: once the leader's rear is on the exit lane the two share a lane and the
-/// headway check takes over.
-fn crosses(map: &IntersectionMap, a: &Vehicle, b: &Vehicle) -> bool {
-    map.conflict_point(a.path, b.path).is_some_and(|p| p.kind == ConflictKind::Crossing)
-}
-
 /// Shield parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ShieldConfig {
@@ -135,6 +123,21 @@ impl ShieldConfig {
             a_min_mps2,
             a_max_mps2,
         }
+    }
+}
+
+impl ShieldConfig {
+    /// Half-extent of the zone around a conflict point along either path, m (see the module docs).
+    pub fn zone_radius_m(&self, point: &ConflictPoint) -> f32 {
+        let base = self.conflict_radius_m;
+        if point.kind == ConflictKind::Merge {
+            // The bodies touch from `overlap` before the exit lane; after it the headway check also holds.
+            return base.max(point.overlap_m);
+        }
+        // Below 15° the formula runs away; such a "crossing" is a merge in all but name.
+        let theta = point.angle_rad.clamp(MIN_CROSSING_ANGLE_RAD, core::f32::consts::FRAC_PI_2);
+        let overlap = 0.5 * self.vehicle_width_m * (1.0 / libm::sinf(theta) + 1.0 / libm::tanf(theta));
+        base + (overlap - 0.5 * self.vehicle_width_m).max(0.0)
     }
 }
 
@@ -474,63 +477,36 @@ impl<const N: usize> Shield<N> {
         deferred: &mut [bool; N],
         verdicts: &mut [Verdict; N],
     ) {
-        let nodes = graph.nodes();
-        let n = nodes.len();
-        // Every pair of crossing paths from the map (see `crosses`), then the graph's merge and same-lane edges.
-        let crossing_pairs = || {
-            (0..n)
-                .flat_map(move |a| (a + 1..n).map(move |b| (a, b)))
-                .filter(move |&(a, b)| crosses(map, &nodes[a].vehicle, &nodes[b].vehicle))
-                .map(|(a, b)| (a, b, RelationKind::Crossing))
-        };
-        let merge_and_lane_edges = || {
-            graph
-                .edges()
-                .iter()
-                .map(|e| (e.source as usize, e.target as usize, e.relation.kind()))
-                // Crossing edges come in both directions; check each pair once.
-                .filter(move |&(src, dst, kind)| {
-                    kind == RelationKind::SameLane
-                        || (src < dst && !crosses(map, &nodes[src].vehicle, &nodes[dst].vehicle))
-                })
-        };
+        let n = graph.nodes().len();
         for _ in 0..=n {
             let mut changed = false;
-            for (src, dst, kind) in crossing_pairs().chain(merge_and_lane_edges()) {
-                if stage[src] != Stage::Advised && stage[dst] != Stage::Advised {
+            // Every pair with a conflict point (see `first_violation`), each once; then the same-lane edges.
+            for (a, b) in (0..n).flat_map(|a| (a + 1..n).map(move |b| (a, b))) {
+                if stage[a] != Stage::Advised && stage[b] != Stage::Advised {
                     continue;
                 }
-                let violation = match kind {
-                    RelationKind::Crossing => self.crossing_violation(
-                        map,
-                        graph,
-                        (src, p.motion(src, stage[src])),
-                        (dst, p.motion(dst, stage[dst])),
-                    ),
-                    RelationKind::SameLane if stage[dst] == Stage::Advised => {
-                        self.headway_violation(map, graph, (src, p.motion(src, stage[src])), dst, &p.chosen[dst])
-                    }
-                    RelationKind::SameLane => None,
-                };
-                // As when deciding: a conflict far enough ahead is left to the coming checks.
-                if violation.is_some() {
-                    deferred[src] = true;
-                    deferred[dst] = true;
+                let violation =
+                    self.crossing_violation(map, graph, (a, p.motion(a, stage[a])), (b, p.motion(b, stage[b])));
+                changed |= settle_pair(violation, [a, b], inside, stage, deferred, verdicts);
+            }
+            for e in graph.edges() {
+                let (src, dst) = (e.source as usize, e.target as usize);
+                if e.relation.kind() != RelationKind::SameLane || stage[dst] != Stage::Advised {
+                    continue;
                 }
-                if violation.is_some_and(|step| step < GRACE_STEPS) {
-                    for s in [src, dst] {
-                        if stage[s] == Stage::Advised && !inside[s] {
-                            stage[s] = Stage::Local;
-                            verdicts[s] = Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected);
-                            changed = true;
-                        }
-                    }
-                }
+                let violation =
+                    self.headway_violation(map, graph, (src, p.motion(src, stage[src])), dst, &p.chosen[dst]);
+                changed |= settle_pair(violation, [src, dst], inside, stage, deferred, verdicts);
             }
             if !changed {
                 break;
             }
         }
+    }
+
+    /// Half-extent of the zone around a conflict point along either path, m.
+    pub fn zone_radius_m(&self, point: &ConflictPoint) -> f32 {
+        self.config.zone_radius_m(point)
     }
 
     /// The first step at which `slot` following `trajectory` would be unsafe with a neighbour as it stands
@@ -545,21 +521,18 @@ impl<const N: usize> Shield<N> {
         stage: &[Stage; N],
     ) -> Option<usize> {
         let own: Motion<'_> = (trajectory, trajectory);
-        let nodes = graph.nodes();
-        // Crossings from the map, whatever the graph says (see `crosses`).
-        let crossings = (0..nodes.len())
-            .filter(|&other| other != slot && crosses(map, &nodes[slot].vehicle, &nodes[other].vehicle))
-            .filter_map(|other| {
-                self.crossing_violation(map, graph, (slot, own), (other, p.motion(other, stage[other])))
-            });
-        let edges = graph.edges().iter().filter_map(|e| {
+        // Crossings: every other vehicle whose path has a conflict point with this one's, not only the graph's
+        // crossing edges. The graph ends a crossing relation once a rear is past the centre-line point, but at
+        // a shallow crossing the bodies overlap for a zone radius beyond it (measured in SUMO: a vehicle held at
+        // rest 1 m past such a point, hit by one the shield let go on the other path); `occupancy` already
+        // ends a vehicle's occupancy where its zone ends.
+        let crossings = (0..graph.nodes().len()).filter(|&other| other != slot).filter_map(|other| {
+            self.crossing_violation(map, graph, (slot, own), (other, p.motion(other, stage[other])))
+        });
+        let lanes = graph.edges().iter().filter_map(|e| {
             let (src, dst) = (e.source as usize, e.target as usize);
             match e.relation.kind() {
-                // Merges until the leader has merged (then the same-lane edge). Both directions are in the
-                // graph: the one into this slot suffices.
-                RelationKind::Crossing if dst == slot && !crosses(map, &nodes[src].vehicle, &nodes[dst].vehicle) => {
-                    self.crossing_violation(map, graph, (slot, own), (src, p.motion(src, stage[src])))
-                }
+                RelationKind::Crossing => None,
                 RelationKind::SameLane if dst == slot => {
                     self.headway_violation(map, graph, (src, p.motion(src, stage[src])), slot, trajectory)
                 }
@@ -571,20 +544,7 @@ impl<const N: usize> Shield<N> {
                 _ => None,
             }
         });
-        crossings.chain(edges).min()
-    }
-
-    /// Half-extent of the zone around a conflict point along either path, m.
-    pub fn zone_radius_m(&self, point: &ConflictPoint) -> f32 {
-        let base = self.config.conflict_radius_m;
-        if point.kind == ConflictKind::Merge {
-            // The bodies touch from `overlap` before the exit lane; after it the headway check also holds.
-            return base.max(point.overlap_m);
-        }
-        // Below 15° the formula runs away; such a "crossing" is a merge in all but name.
-        let theta = point.angle_rad.clamp(MIN_CROSSING_ANGLE_RAD, core::f32::consts::FRAC_PI_2);
-        let overlap = 0.5 * self.config.vehicle_width_m * (1.0 / libm::sinf(theta) + 1.0 / libm::tanf(theta));
-        base + (overlap - 0.5 * self.config.vehicle_width_m).max(0.0)
+        crossings.chain(lanes).min()
     }
 
     /// The steps at which a vehicle moving somewhere between `slowest` and `fastest` may occupy the zone
@@ -658,6 +618,33 @@ impl<const N: usize> Shield<N> {
         let stoppable = gap + stopping(end_speed(leader_t)) - stopping(end_speed(follower_t)) >= self.config.min_gap_m;
         (!stoppable).then_some(HORIZON_STEPS + 1)
     }
+}
+
+/// `settle`'s handling of one checked pair: a conflict marks both deferred, one within the grace time sends
+/// the advised vehicles of the pair that are outside the junction to local planning. Whether any changed.
+fn settle_pair<const N: usize>(
+    violation: Option<usize>,
+    pair: [usize; 2],
+    inside: &[bool; N],
+    stage: &mut [Stage; N],
+    deferred: &mut [bool; N],
+    verdicts: &mut [Verdict; N],
+) -> bool {
+    // As when deciding: a conflict far enough ahead is left to the coming checks.
+    if violation.is_some() {
+        pair.iter().for_each(|&s| deferred[s] = true);
+    }
+    let mut changed = false;
+    if violation.is_some_and(|step| step < GRACE_STEPS) {
+        for s in pair {
+            if stage[s] == Stage::Advised && !inside[s] {
+                stage[s] = Stage::Local;
+                verdicts[s] = Verdict::LocalPlanning(LocalPlanningReason::ShieldRejected);
+                changed = true;
+            }
+        }
+    }
+    changed
 }
 
 #[cfg(test)]

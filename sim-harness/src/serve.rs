@@ -244,6 +244,7 @@ impl<R: Read, W: Write> Server<'_, R, W> {
             work_dir: self.options.work_dir.clone(),
             gui: self.options.gui,
             coupling: self.options.coupling,
+            liveness: true,
         })
     }
 
