@@ -647,7 +647,8 @@ where
                             work_dir: work_dir.clone(),
                             gui: config.gui,
                             coupling: config.coupling,
-                            liveness: true,
+                            // `--shield off` measures the policy alone: neither of the RSU's guards.
+                            liveness: config.shield,
                         };
                         let plan = scenario::plan(&spec, job.key.seed)?;
                         let routes: HashMap<String, u8> = plan.into_iter().map(|v| (v.id, v.path)).collect();

@@ -244,7 +244,9 @@ impl<R: Read, W: Write> Server<'_, R, W> {
             work_dir: self.options.work_dir.clone(),
             gui: self.options.gui,
             coupling: self.options.coupling,
-            liveness: true,
+            // The RSU's two guards together: with the shield off the learner drives alone (the paper's
+            // training, which learns from its own collisions); with it on it learns behind what the RSU ships.
+            liveness: shield,
         })
     }
 
