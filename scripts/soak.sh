@@ -3,6 +3,8 @@
 # shield off at 1200 veh/h, then a table of collisions per run (one run = one ω) and per simulated hour, and of
 # runs that stalled (gridlock: no trip finished for 120 s).
 #   scripts/soak.sh [HOURS=10] [OMEGAS=11] [SWEEPS="1200:on 1800:on 2400:on 1200:off"]
+# $SIM_HARNESS names a harness binary to use instead of building target/release/sim-harness, and $SOAK_SUMO
+# (traci, the default, or libsumo with a harness built with --features libsumo) how it talks to SUMO.
 # Each sweep is `sim-harness eval --duration HOURS*3600 --omegas OMEGAS --shield on|off --demand D` into
 # results/soak/<demand>_shield_<on|off>/ (log beside it); rerunning resumes from the finished jobs. The table
 # is printed and written to results/soak/summary.txt. Exits 1 if a sweep failed (the others still run).
@@ -24,8 +26,18 @@ python=python3
 export PATH="$PWD/.venv/bin:$PATH"
 out=results/soak
 mkdir -p "$out"
-cargo build --release -q -p sim-harness
-bin=target/release/sim-harness
+if [[ -n "${SIM_HARNESS:-}" ]]; then
+  bin=$SIM_HARNESS
+  [[ -x "$bin" ]] || { echo "soak.sh: SIM_HARNESS=$bin is not an executable" >&2; exit 2; }
+else
+  cargo build --release -q -p sim-harness
+  bin=target/release/sim-harness
+fi
+sumo=${SOAK_SUMO:-traci}
+if ! [[ "$sumo" =~ ^(traci|libsumo)$ ]]; then
+  echo "soak.sh: SOAK_SUMO must be traci or libsumo, got '$sumo'" >&2
+  exit 2
+fi
 
 failed=0
 sweeps=()
@@ -38,8 +50,8 @@ for run in $sweep_list; do
   shield=${run##*:}
   name="${demand}_shield_${shield}"
   sweeps+=("$name")
-  echo "== $name: eval --duration $duration --omegas $omegas --shield $shield --demand $demand" >&2
-  if ! "$bin" eval --duration "$duration" --omegas "$omegas" --shield "$shield" --demand "$demand" \
+  echo "== $name: eval --duration $duration --omegas $omegas --shield $shield --demand $demand --sumo $sumo" >&2
+  if ! "$bin" eval --duration "$duration" --omegas "$omegas" --shield "$shield" --demand "$demand" --sumo "$sumo" \
       --out "$out/$name" >"$out/$name.log" 2>&1; then
     echo "soak.sh: $name failed; see $out/$name.log:" >&2
     tail -n 5 "$out/$name.log" >&2

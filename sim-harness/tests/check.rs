@@ -82,7 +82,9 @@ fn expectations_from_a_report_keep_their_margins() {
     assert!(min <= 0.95 * hv && min > 0.95 * hv - 1e-3, "{min} vs {hv}");
     let collisions: usize = report.records.iter().map(|r| r.collisions).sum();
     assert_eq!(e.max_collisions, Some(collisions + 2));
-    assert_eq!(e.min_front_size, Some(report.fronts.paper.indices.len() - 1));
+    // One point fewer, but never below one point while the report has any.
+    let size = report.fronts.paper.indices.len();
+    assert_eq!(e.min_front_size, Some((size - 1).max(size.min(1))));
     assert!(
         check(&report, Some(&MetricsFile { paper: Some(e), reference: None }))
             .iter()

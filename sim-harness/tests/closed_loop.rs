@@ -14,6 +14,9 @@ fn work_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// CO₂ of one 0.1 s step at 10 g/s, mg.
+const ONE_STEP_AT_FULL_THROTTLE_MG: f64 = 1000.0;
+
 #[test]
 fn closed_loop_agrees_with_sumo_tripinfo() {
     let dir = work_dir("tripinfo");
@@ -55,9 +58,11 @@ fn closed_loop_agrees_with_sumo_tripinfo() {
             t.travel_time_s()
         );
         let co2 = t.co2_mg.expect("emissions device on");
-        // SUMO integrates the same per-step rates; allow 1 % for the insertion and arrival steps.
+        // SUMO integrates the same per-step rates; allow 1 % and one 0.1 s step at up to 10 g/s (a petrol car
+        // at full throttle: a policy that accelerates hard out of the junction) for the insertion or arrival
+        // step that one side counts and the other does not.
         assert!(
-            (trip.co2_mg - co2).abs() <= 0.01 * co2.max(1.0) + 1.0,
+            (trip.co2_mg - co2).abs() <= 0.01 * co2.max(1.0) + ONE_STEP_AT_FULL_THROTTLE_MG,
             "{}: CO2 {} vs SUMO {}",
             trip.vehicle,
             trip.co2_mg,

@@ -14,7 +14,11 @@ use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use sim_harness::scenes::{GoldenScenes, Scene, golden_scenes, scene_graph};
 
-const TOLERANCE: f32 = 1e-5;
+/// Agreement between any two of torch, onnxruntime, tract and native, m/s². Each backend sums in its own order,
+/// so float32 rounding grows with the activations of a trained actor: native and tract differ by 1.03e-5 on the
+/// shipped model's over-capacity scene (the trainer's own ONNX checks met 1.4e-5 on random scenes). A wrong
+/// export (a weight, a bias, a relation) is orders of magnitude above this.
+const TOLERANCE: f32 = 5e-5;
 
 fn onnx_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../onnx")
