@@ -295,6 +295,37 @@ pub fn relation_kind(map: &IntersectionMap, source: &Vehicle, target: &Vehicle) 
     same_lane.then_some(RelationKind::SameLane)
 }
 
+/// How two vehicles' path positions map onto the lane they share, if any: subtract `offset_*` from each one's
+/// `s_m` to get positions along that lane. The same path or approach share it in path positions (an approach
+/// only up to [`DIVERGE_M`] into the junction: `approach_only`); paths merging into one exit share the exit
+/// lane, in positions past each one's `exit_m`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SharedLane {
+    /// Offset of the leader's path position, m.
+    pub offset_leader_m: f32,
+    /// Offset of the follower's path position, m.
+    pub offset_follower_m: f32,
+    /// The shared lane is only their common approach.
+    pub approach_only: bool,
+}
+
+/// The lane `leader` and `follower` share ([`SharedLane`]); `None` for unknown paths or paths that share none.
+pub fn shared_lane(map: &IntersectionMap, leader: &Vehicle, follower: &Vehicle) -> Option<SharedLane> {
+    let (pl, pf) = (map.path(leader.path)?, map.path(follower.path)?);
+    let lane = |offset_leader_m, offset_follower_m, approach_only| {
+        Some(SharedLane { offset_leader_m, offset_follower_m, approach_only })
+    };
+    if leader.path == follower.path {
+        lane(0.0, 0.0, false)
+    } else if pl.approach == pf.approach {
+        lane(0.0, 0.0, true)
+    } else if pl.exit == pf.exit {
+        lane(pl.exit_m, pf.exit_m, false)
+    } else {
+        None
+    }
+}
+
 /// A vehicle has cleared a point once its rear is past it.
 fn cleared(front_s_m: f32, point_s_m: f32) -> bool {
     front_s_m - VEHICLE_LENGTH_M > point_s_m

@@ -66,7 +66,7 @@
 
 use heapless::Vec;
 
-use crate::graph::{Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
+use crate::graph::{Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle, shared_lane};
 use crate::map::IntersectionMap;
 use crate::shield::ShieldConfig;
 
@@ -556,15 +556,8 @@ impl<const N: usize> Liveness<N> {
 
 /// Bumper-to-bumper gap from `follower` to `leader` along the lane they share, m (`None`: no shared lane).
 fn lane_gap(map: &IntersectionMap, leader: &Vehicle, follower: &Vehicle) -> Option<f32> {
-    let (pl, pf) = (map.path(leader.path)?, map.path(follower.path)?);
-    let along = if leader.path == follower.path || pl.approach == pf.approach {
-        leader.s_m - follower.s_m
-    } else if pl.exit == pf.exit {
-        (leader.s_m - pl.exit_m) - (follower.s_m - pf.exit_m)
-    } else {
-        return None;
-    };
-    Some(along - VEHICLE_LENGTH_M)
+    let lane = shared_lane(map, leader, follower)?;
+    Some((leader.s_m - lane.offset_leader_m) - (follower.s_m - lane.offset_follower_m) - VEHICLE_LENGTH_M)
 }
 
 #[cfg(test)]

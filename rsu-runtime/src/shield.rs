@@ -59,7 +59,7 @@
 //! trajectories live in the shield (`3 × N × (steps + 1)` floats) and so does the memory of the last advice
 //! (`N` entries).
 
-use crate::graph::{DIVERGE_M, Graph, RelationKind, VEHICLE_LENGTH_M, Vehicle};
+use crate::graph::{DIVERGE_M, Graph, RelationKind, SharedLane, VEHICLE_LENGTH_M, Vehicle, shared_lane};
 use crate::map::{ConflictKind, ConflictPoint, IntersectionMap};
 use crate::message::LocalPlanningReason;
 
@@ -589,15 +589,9 @@ impl<const N: usize> Shield<N> {
         follower_t: &Trajectory,
     ) -> Option<usize> {
         let (vl, vf) = (&graph.nodes()[leader].vehicle, &graph.nodes()[follower].vehicle);
-        let (pl, pf) = (map.path(vl.path)?, map.path(vf.path)?);
-        // Lane coordinates: path positions for the same path or approach, exit-lane positions after a merge.
-        let (offset_l, offset_f, approach_only) = if vl.path == vf.path {
-            (0.0, 0.0, false)
-        } else if pl.approach == pf.approach {
-            (0.0, 0.0, true)
-        } else {
-            (pl.exit_m, pf.exit_m, false)
-        };
+        let pl = map.path(vl.path)?;
+        let SharedLane { offset_leader_m: offset_l, offset_follower_m: offset_f, approach_only } =
+            shared_lane(map, vl, vf)?;
         // From the first step on: no advice changes the present.
         for (step, (&sl, &sf)) in leader_t.iter().zip(follower_t.iter()).enumerate().skip(1) {
             if approach_only && sl - VEHICLE_LENGTH_M >= pl.entry_m + DIVERGE_M {
