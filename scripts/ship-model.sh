@@ -3,7 +3,8 @@
 # traffic, export it to onnx/pareto.onnx with its provenance in the metadata, and regenerate everything made
 # from the model: the golden outputs, the native weight blob, the committed evaluation figures with the
 # baselines (sim-harness/figures/), onnx/metrics.json, and the test sweep's claims (results/claims/claims.md,
-# for the docs). The firmware's figures come from scripts/cross.sh (part of scripts/test.sh).
+# for the docs). The shipped model's own evidence (the selection, the claims' figures, the select example) is
+# kept beside it in onnx/evidence/. The firmware's figures come from scripts/cross.sh (part of scripts/test.sh).
 #
 #   scripts/ship-model.sh RUN_DIR        # e.g. ~/rsu-runs/paper/seed1
 #
@@ -64,4 +65,7 @@ print(f"{statistics.quantiles([r['mean_petrol_co2_g_s'] for r in records], n=4)[
 EOF
 )
 $harness select --report "$report" --max-co2 "$cap" --min-speed "$floor" | tee results/claims/select.txt
+mkdir -p onnx/evidence
+cp "$selection" onnx/evidence/selection.json
+cp results/claims/claims.json results/claims/select.txt onnx/evidence/
 echo "shipped step $step of $run; claims in results/claims/claims.md, the select example in results/claims/select.txt"

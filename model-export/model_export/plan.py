@@ -1,9 +1,9 @@
 """Training plans: a committed list of runs that a background worker carries across sessions.
 
-    python -m model_export.plan resume  [--plan onnx/training/plan.toml] [--runs DIR] [--harness PATH] [--foreground]
+    python -m model_export.plan resume  [--plan training/plan.toml] [--runs DIR] [--harness PATH] [--foreground]
     python -m model_export.plan status  [--plan ...] [--runs DIR] [--json]
     python -m model_export.plan stop    [--runs DIR]
-    python -m model_export.plan collect [--plan ...] [--runs DIR] [--into onnx/training]
+    python -m model_export.plan collect [--plan ...] [--runs DIR] [--into training]
 
 A plan (TOML) names runs: scenario, seed, steps and the options of `model_export.train`; each run lives in
 `<runs>/<name>` (`<runs>`: `--runs`, else `$RSU_RUNS`, else `~/rsu-runs`; `<name>` defaults to
@@ -20,7 +20,7 @@ A plan (TOML) names runs: scenario, seed, steps and the options of `model_export
 - `status` tells where each run stands (steps, last evaluation, best checkpoint, whether a worker runs it).
 - `stop` ends the worker and its training process (the runs resume from their checkpoints).
 - `collect` copies each run's logs (`training.csv`, `episodes.csv`, `provenance.csv`, `status.json`) into the
-  repository (`onnx/training/<name>/`), to be committed; never checkpoints or replay buffers.
+  repository (`training/<name>/`), to be committed; never checkpoints or replay buffers.
 
 Each (re)start of a run appends a row to its `provenance.csv`: the step it starts from, the code commit of the
 work tree and whether that tree had uncommitted changes, so that every stretch of a run names the code that
@@ -50,8 +50,8 @@ from typing import Any, TextIO
 from model_export import export, train
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_PLAN = REPO_ROOT / "onnx" / "training" / "plan.toml"
-DEFAULT_COLLECT = REPO_ROOT / "onnx" / "training"
+DEFAULT_PLAN = REPO_ROOT / "training" / "plan.toml"
+DEFAULT_COLLECT = REPO_ROOT / "training"
 ATTEMPTS = 3
 """Training processes started for one run in one worker before it gives up on the run."""
 LOCK_NAME = "plan.lock"

@@ -7,7 +7,7 @@ policy noise, N(0, 0.2²) clipped to ±0.5 m/s², is absolute where Fujimoto et 
 (N(0, 1²) clipped to ±2.5 m/s² for ±5 m/s²): so small a smoothing barely regularises the critic over actions,
 and with it the critic loss of two of four reference-scenario runs grew from ~0.4 by ×400 and ×8 000 within
 30–50k steps (from 55k and 80k steps on; a third had doubled by 110k), while Q of the actor's actions rose far
-above any return its crawling policy could earn (onnx/training/README.md). The
+above any return its crawling policy could earn (training/README.md). The
 critic's gradient norm is also clipped at 10, so that a burst of large TD errors (a −10 collision, a
 bootstrap from a far-off state) moves it a bounded step.
 

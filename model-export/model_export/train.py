@@ -42,14 +42,11 @@ reads), `evals/step<N>/` (the ONNX file and `sim-harness eval`'s report). Every 
 but `tb/`: TensorBoard event files (`model_export.board`: losses, Q estimates, per-objective episode returns,
 collisions, steps/s, the evaluations; `tensorboard --logdir ~/rsu-runs`), appended to as the run goes.
 
-Cost (reference scenario, release harness with libsumo, 2-core AVX2 VM, 2026-12-18, `--learners 2 --eval-sumo
-libsumo --env-sumo libsumo`, the minibatch split equally): a whole 300 000-step run took 0.92 h (seed 8), 11.1 ms
-per step once updates start: learning 9.9 ms, acting 0.61 ms, `env.step` 0.63 ms (the C++ trunk passes are ~57 % of
-the first learner's time). The VM's speed drifts: the same update code took 1.33 h on a slow day (seed 7).
-`training.csv` splits each interval's wall time into acting, `env.step` and learning (`act_s`, `env_s`, `learn_s`);
-`learn_wait_s` is the part of `learn_s` that learner 0 waited for the others at the gradient barriers (what an
-uneven split costs). `--env-sumo libsumo` trains the same run bit-identically, ~3 % faster. The figures' history and
-the benchmarks are in model-export/README.md (`python -m model_export.bench_networks`).
+Cost: `training.csv` splits each interval's wall time into acting, `env.step` and learning (`act_s`, `env_s`,
+`learn_s`); `learn_wait_s` is the part of `learn_s` that learner 0 waited for the others at the gradient barriers
+(what an uneven split costs). `--env-sumo libsumo` trains the same run bit-identically and a little faster. The
+measured figures per scenario are in docs/benchmarks.md and docs/training.md (`python -m
+model_export.bench_networks` times the parts).
 """
 
 from __future__ import annotations
@@ -90,14 +87,13 @@ EVAL_ATTEMPTS = 3
 """Runs of `sim-harness eval` per evaluation before training stops on a failure."""
 EVAL_PARITY_TOLERANCE = 1e-4
 """torch vs onnxruntime, m/s², for the ONNX files of in-training evaluations: the floor of `parity_tolerance`.
-Looser than the shipped export's 1e-5: as training grows the activations, float32 summation order alone reached
-~1.4e-5 on random scenes (it stopped a run at step 95k), and an evaluation is judged by the RSU runtime's own
-outputs anyway."""
+Looser than the shipped export's 1e-5: as training grows the activations, float32 summation order alone exceeds
+1e-5 on random scenes, and an evaluation is judged by the RSU runtime's own outputs anyway."""
 EVAL_PARITY_ROUNDING_FACTOR = 8.0
 """How many times torch's own float32 rounding error (against float64) onnxruntime may differ from torch by:
 both round in their own summation order, each about as far from the exact result. A fixed tolerance does not
-follow the weights' growth: seed 6 reached 1.38e-4 (output 3.49 m/s²) at step ~195k and stopped; an export bug
-(a wrong weight, a missing bias) is orders of magnitude above either."""
+follow the weights' growth (a reference-scenario run reaches 1.4e-4 on outputs of ~3.5 m/s² by 200k steps); an
+export bug (a wrong weight, a missing bias) is orders of magnitude above either."""
 CHECKPOINT_VERSION = 2
 """2: the optimizers' state is one flat buffer per network (td3.FlatAdam); 1 was torch.optim.Adam's."""
 TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
