@@ -4,7 +4,7 @@
         [--checkpoint-every-s 600] [--harness PATH] [--start-steps 25000] [--batch-size 256 | --batch-vehicles V]
         [--update-every 1] [--eval-every 5000]
         [--eval-omegas 11] [--eval-episodes 10] [--eval-duration 120] [--eval-jobs 2]
-        [--episode-duration 0] [--shield off|on] [--threads 1] [--learners 1] [--eval-sumo traci|libsumo]
+        [--episode-duration S] [--shield off|on] [--threads 1] [--learners 1] [--eval-sumo traci|libsumo]
         [--env-sumo traci|libsumo] [--tensorboard on|off]
 
 The loop, top to bottom:
@@ -104,6 +104,12 @@ EPISODE_COLUMNS = ("episode", "start_step", "steps", "seed", "sumo_seed", "omega
 PROGRESS_EVERY_S = 30.0
 CHECKPOINT_EVERY_S = 600.0
 """Default upper bound on the wall time between two checkpoints (`--checkpoint-every-s`)."""
+EPISODE_DURATION_S = {"paper": 300.0, "reference": 0.0}
+"""Default simulated seconds per training episode (`--episode-duration`; 0 is the scenario's own duration). The
+paper scenario's own is an hour of traffic, made for evaluation: as a training episode it would draw ω once per
+36 000 steps and, since in-training evaluations come at episode ends, evaluate as rarely, once the policy stops
+colliding. 300 s holds ~100 vehicles and lets queues form (docs/training.md); the reference scenario's own 100 s
+are the reference's episodes."""
 RUNS_ENV = "RSU_RUNS"
 """Environment variable naming the folder that holds run directories by default (else `~/rsu-runs`)."""
 # Settings a resumed run must share with the run it continues (`--steps` may grow).
@@ -154,8 +160,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                         help="how the training environment's harness (`sim-harness serve`) runs SUMO (libsumo: "
                              "in-process, a faster step and episode start; needs a harness built with "
                              "--features libsumo; same traffic)")
-    parser.add_argument("--episode-duration", type=float, default=0.0,
-                        help="simulated s per training episode (0: the scenario's own, paper 300, reference 100)")
+    parser.add_argument("--episode-duration", type=float, default=None,
+                        help="simulated s per training episode (default: paper 300, reference 0; 0: the scenario's "
+                             "own duration, paper 3600, reference 100)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads (1 when runs share the machine; 2 for a lone run on 2 cores: a TD3 "
                              "update measured 41 -> 34 ms)")
@@ -182,6 +189,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                  "threads", "learners"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name.replace('_', '-')} must be positive")
+    if args.episode_duration is None:
+        args.episode_duration = EPISODE_DURATION_S[args.scenario]
+    if not (math.isfinite(args.episode_duration) and args.episode_duration >= 0):
+        parser.error(f"--episode-duration must be a number of seconds >= 0, got {args.episode_duration}")
     if args.start_steps < 0:
         parser.error("--start-steps must not be negative")
     if args.lead_share is not None and not (args.learners > 1 and 0.0 < args.lead_share < 1.0):

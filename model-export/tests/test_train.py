@@ -269,6 +269,19 @@ def test_the_default_run_directory_is_outside_the_work_tree(monkeypatch: pytest.
         train.parse_args(["--scenario", "paper", "--seed", "4", "--checkpoint-every-s", "-1"])
 
 
+def test_paper_training_episodes_default_to_300_simulated_seconds() -> None:
+    # The paper scenario's own duration is an hour: as a training episode it would draw ω and evaluate once per
+    # 36 000 steps as soon as the policy stops colliding.
+    paper = train.parse_args(["--scenario", "paper", "--seed", "1"])
+    assert paper.episode_duration == 300.0
+    assert train.parse_args(["--scenario", "reference", "--seed", "1"]).episode_duration == 0.0
+    kept = train.parse_args(["--scenario", "paper", "--seed", "1", "--episode-duration", "0"])
+    assert kept.episode_duration == 0.0  # what runs begun with the scenario's own duration resume with
+    for bad in ("-1", "nan", "inf"):
+        with pytest.raises(SystemExit):
+            train.parse_args(["--scenario", "paper", "--seed", "1", "--episode-duration", bad])
+
+
 def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> None:
     """With --learners 2 every update is shared by a second process; the run stays reproducible and resumable
     (the learners restart as copies of the checkpoint's agent)."""
