@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Every test of the project: formatting and lints (Rust; ruff and mypy on the Python package), the Rust
-# workspace (unit, property and golden tests), the Python package, the ARM builds (thumbv7em image, aarch64
-# tests under qemu-user), and a bounded fuzz run of each cargo-fuzz target (FUZZ_SECONDS, default 60).
+# Every test of the project: formatting and lints (Rust code and docs; ruff and mypy on the Python package),
+# the Rust workspace (unit, property, golden and doc tests), the Python package, the ARM builds (thumbv7em
+# image, aarch64 tests under qemu-user), and a bounded fuzz run of each cargo-fuzz target (FUZZ_SECONDS,
+# default 60).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -19,6 +20,8 @@ echo "== ruff and mypy (model-export; configured in its pyproject.toml)"
 (cd model-export && ../.venv/bin/ruff check model_export tests && ../.venv/bin/mypy)
 echo "== cargo clippy (all targets, all features, -D warnings)"
 cargo clippy --workspace --all-targets --all-features -- -D warnings
+echo "== cargo doc (no deps, all features, -D warnings: broken or private intra-doc links, bad HTML)"
+RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --workspace --all-features
 echo "== cargo test --workspace"
 cargo test --workspace
 echo "== sim-harness with libsumo (SUMO in-process): the same traffic as over TraCI"

@@ -212,6 +212,49 @@ impl<const N: usize, const E: usize> Graph<N, E> {
     }
 
     /// Rebuilds the graph from `vehicles` (at most `N`, any order); on an error the graph is left empty.
+    ///
+    /// # Example
+    ///
+    /// Vehicles 1 and 3 behind each other on path 1 (south, straight), vehicle 2 on path 4 (east, straight),
+    /// all before their stop lines (the approaches are 100 m long): one same-lane edge, leader to follower,
+    /// and crossing edges both ways between each of them and vehicle 2.
+    ///
+    /// ```
+    /// use rsu_runtime::graph::{Graph, GraphError, Relation, RelationKind, Vehicle};
+    /// use rsu_runtime::map::{IntersectionMap, paper_paths};
+    /// use rsu_runtime::message::Powertrain;
+    ///
+    /// # fn main() -> Result<(), GraphError> {
+    /// let map = IntersectionMap::paper();
+    /// let vehicle = |id, path: u8, s_m, powertrain| {
+    ///     let (xy_m, heading_rad) = paper_paths()[path as usize].pose_at(s_m);
+    ///     Vehicle { id, path, s_m, xy_m, heading_rad, speed_mps: 10.0, accel_mps2: 0.0, powertrain }
+    /// };
+    /// let vehicles = [
+    ///     vehicle(2, 4, 80.0, Powertrain::Electric),
+    ///     vehicle(1, 1, 90.0, Powertrain::Petrol),
+    ///     vehicle(3, 1, 70.0, Powertrain::Electric),
+    /// ];
+    ///
+    /// let mut graph: Graph<8, 56> = Graph::new();
+    /// graph.build(&map, &vehicles, 0.3)?;
+    /// let first = &graph.nodes()[0]; // slots in ascending id
+    /// assert_eq!(first.vehicle.id, 1);
+    /// assert_eq!(first.features, [-0.1, 10.0 / map.speed_limit_mps(), 0.0, 0.0]); // [s, v, ã, k]
+    /// let kinds = graph.edges().iter().map(|e| e.relation.kind());
+    /// assert_eq!(kinds.filter(|&k| k == RelationKind::SameLane).count(), 1);
+    /// assert_eq!(graph.edges().len(), 5);
+    /// // Edges are sorted by target: first the one into vehicle 1 (petrol) from vehicle 2 (electric).
+    /// let edge = graph.edges()[0];
+    /// assert_eq!((edge.source, edge.target), (1, 0));
+    /// assert_eq!(edge.relation, Relation::new(RelationKind::Crossing, Powertrain::Electric, Powertrain::Petrol));
+    ///
+    /// let lost = Vehicle { path: 200, ..vehicles[0] };
+    /// assert_eq!(graph.build(&map, &[lost], 0.3), Err(GraphError::UnknownPath { vehicle_id: 2 }));
+    /// assert!(graph.nodes().is_empty());
+    /// # Ok(())
+    /// # }
+    /// ```
     pub fn build(&mut self, map: &IntersectionMap, vehicles: &[Vehicle], omega: f32) -> Result<(), GraphError> {
         self.clear();
         if !(0.0..=1.0).contains(&omega) {

@@ -19,12 +19,54 @@
 //!
 //! So the tag covers version, sender, sequence, message kind and payload. An all-zero tag means "not
 //! authenticated" (a sender without keys) and is refused as such. Advisories are tagged by the RSU with the
-//! addressed vehicle's key, so each vehicle can check the advice meant for it. Version 1 had no sender,
-//! sequence or tag.
+//! addressed vehicle's key, so each vehicle can check the advice meant for it. A version-1 frame (no sender,
+//! sequence or tag) is refused as [`DecodeError::Version`].
 //!
 //! Coordinates are in the intersection frame: metres, origin at the junction centre, x east, y north.
 //! Headings are mathematical: radians from +x, counter-clockwise (SUMO's navigational degrees are converted
 //! by the sender, see `heading_from_navigational_deg`).
+//!
+//! # Example
+//!
+//! A vehicle's report, tagged with its own key, COBS-framed and decoded back; garbage gives a typed error.
+//!
+//! ```
+//! use rsu_runtime::auth::KeySet;
+//! use rsu_runtime::message::{
+//!     DecodeError, Frame, MAX_COBS_FRAME_LEN, Message, Powertrain, Sender, VehicleReport, decode_cobs_frame,
+//!     decode_frame, encode_cobs_frame,
+//! };
+//!
+//! # fn main() -> Result<(), DecodeError> {
+//! let keys = KeySet::derive(b"doc example");
+//! let key = keys.vehicle_key(7);
+//! let report = VehicleReport {
+//!     vehicle_id: 7,
+//!     timestamp_ms: 1_000,
+//!     path: 1,
+//!     position_m: 90.0,
+//!     x_m: 1.6,
+//!     y_m: -17.2,
+//!     heading_rad: core::f32::consts::FRAC_PI_2,
+//!     speed_mps: 10.0,
+//!     accel_mps2: 0.0,
+//!     powertrain: Powertrain::Petrol,
+//! };
+//! let frame = Frame::new(Sender::Vehicle(7), 1, Message::Report(report));
+//! let mut buf = [0u8; MAX_COBS_FRAME_LEN];
+//! let wire = encode_cobs_frame(&frame, Some(&key), &mut buf).expect("MAX_COBS_FRAME_LEN holds every frame");
+//! assert_eq!(wire.last(), Some(&0)); // the frame delimiter
+//!
+//! let decoded = decode_cobs_frame(wire)?;
+//! assert_eq!(decoded.frame, frame);
+//! assert!(decoded.verify(&key));
+//! assert!(!decoded.verify(&keys.vehicle_key(8)));
+//!
+//! assert_eq!(decode_frame(&[0x13, 0x37]), Err(DecodeError::Version { found: 0x13 }));
+//! assert_eq!(decode_cobs_frame(&mut [0x05, 0x01, 0x00]), Err(DecodeError::Framing));
+//! # Ok(())
+//! # }
+//! ```
 
 use postcard::experimental::max_size::MaxSize;
 use serde::{Deserialize, Serialize};

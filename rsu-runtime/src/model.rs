@@ -5,15 +5,16 @@
 //! neighbourhood is averaged once and multiplied once, and empty relations and padding slots cost nothing.
 //!
 //! Kernel layout (chosen by `benches/inference.rs`, which times the candidate register blocks and the
-//! instruction sets): every product is a small matrix–matrix product of a weight matrix with [`BLOCK`] = 4
+//! instruction sets): every product is a small matrix–matrix product of a weight matrix with `BLOCK` = 4
 //! inputs at a time — 4 vehicles, or 4 (target, relation) pairs of one relation — accumulating 16 output rows
-//! per input in registers, so a weight column is loaded once per 4 inputs. The first version multiplied one
-//! pair at a time (a mat-vec), re-reading a 16–24 KB weight matrix per pair: 1.7–1.9× slower at N = 32 in
-//! the same (x86-64 baseline) instruction set. On x86-64 hosts with AVX2, [`NativeActor`] runs the same code
-//! compiled for AVX2 (a further 2.1–2.6×).
+//! per input in registers, so a weight column is loaded once per 4 inputs. One pair at a time (a mat-vec)
+//! would re-read a 16–24 KB weight matrix per pair: 1.7–1.9× slower at N = 32 in the same (x86-64 baseline)
+//! instruction set. On x86-64 hosts with AVX2, [`NativeActor`] runs the same code compiled for AVX2 (a further
+//! 2.1–2.6×).
+//!
 //! The actor holds nothing but its borrowed weights: its scratch, two `N × 64` activation buffers (16 KiB at
-//! `N = 32`) and one block's inputs and outputs (~3 KB), lives on the stack during a call. Held in the actor it
-//! counted twice on the firmware: in `.bss`, and again on the start-up stack where the actor was built.
+//! `N = 32`) and one block's inputs and outputs (~3 KB), lives on the stack during a call. Held in the actor,
+//! it would count twice on the firmware: in `.bss`, and again on the start-up stack where the actor is built.
 
 use nalgebra::{Const, MatrixView, SVector};
 
@@ -37,6 +38,46 @@ type Vector<const D: usize> = SVector<f32, D>;
 type View<'a, const R: usize, const C: usize> = MatrixView<'a, f32, Const<R>, Const<C>>;
 
 /// The actor, running on borrowed weights.
+///
+/// # Example
+///
+/// The embedded policy on two vehicles approaching on crossing paths: one acceleration per vehicle within the
+/// policy's bounds, 0 in the padding slots. The native actor cannot fail (`Error = Infallible`). Its outputs
+/// then go through the shield, which advises each vehicle a safe acceleration within the same bounds.
+///
+/// ```
+/// # #[cfg(feature = "embedded-model")]
+/// # fn main() -> Result<(), rsu_runtime::graph::GraphError> {
+/// use rsu_runtime::graph::{Graph, Vehicle};
+/// use rsu_runtime::map::{IntersectionMap, paper_paths};
+/// use rsu_runtime::message::Powertrain;
+/// use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor, Policy};
+/// use rsu_runtime::shield::{Shield, ShieldConfig, Verdict};
+///
+/// let map = IntersectionMap::paper();
+/// let vehicle = |id, path: u8, s_m| {
+///     let (xy_m, heading_rad) = paper_paths()[path as usize].pose_at(s_m);
+///     Vehicle { id, path, s_m, xy_m, heading_rad, speed_mps: 10.0, accel_mps2: 0.0, powertrain: Powertrain::Petrol }
+/// };
+/// let mut graph: Graph<8, 56> = Graph::new();
+/// graph.build(&map, &[vehicle(1, 1, 90.0), vehicle(2, 4, 80.0)], 0.5)?;
+///
+/// let mut actor = NativeActor::<8>::new(EMBEDDED_WEIGHTS.view());
+/// let (a_min, a_max) = (EMBEDDED_WEIGHTS.a_min, EMBEDDED_WEIGHTS.a_max);
+/// let mut proposed = [f32::NAN; 8];
+/// let Ok(()) = actor.infer(&graph, &mut proposed);
+/// assert!(proposed[..2].iter().all(|a| (a_min..=a_max).contains(a)));
+/// assert_eq!(proposed[2..], [0.0; 6]);
+///
+/// let mut shield = Shield::<8>::new(ShieldConfig::new(map.speed_limit_mps(), a_min, a_max));
+/// let mut verdicts = [Verdict::Advise(0.0); 8];
+/// shield.check(&map, &graph, &proposed, &mut verdicts);
+/// assert!(verdicts[..2].iter().all(|v| matches!(v, Verdict::Advise(a) if (a_min..=a_max).contains(a))));
+/// # Ok(())
+/// # }
+/// # #[cfg(not(feature = "embedded-model"))]
+/// # fn main() {}
+/// ```
 pub struct NativeActor<'w, const N: usize> {
     weights: WeightsView<'w>,
     /// `N` only fixes the output width; the scratch lives on the stack during a call (see the module docs).

@@ -250,6 +250,87 @@ pub enum RsuError<E> {
 
 /// The roadside unit: map `'m`, policy `P`, at most `N` controlled vehicles and `E` edges, `T` tracked
 /// senders, replay state in `S`.
+///
+/// # Example
+///
+/// One period of the loop over an in-memory link, with the embedded policy: a vehicle's signed report goes
+/// in, one advisory comes out, tagged with that vehicle's key, and the loop waits out the period.
+///
+/// ```
+/// # #[cfg(feature = "embedded-model")]
+/// # fn main() -> Result<(), rsu_runtime::rsu::RsuError<rsu_runtime::link::LinkFull>> {
+/// use embedded_hal::delay::DelayNs;
+/// use rsu_runtime::auth::KeySet;
+/// use rsu_runtime::graph::{E_MAX, N_MAX};
+/// use rsu_runtime::link::MemoryLink;
+/// use rsu_runtime::map::{IntersectionMap, paper_paths};
+/// use rsu_runtime::message::{
+///     AdvisoryKind, Frame, FrameAccumulator, MAX_COBS_FRAME_LEN, Message, Powertrain, Sender, VehicleReport,
+///     encode_cobs_frame,
+/// };
+/// use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
+/// use rsu_runtime::rsu::{Clock, Rsu, RsuConfig, RsuError};
+///
+/// /// A clock that stands still at 1 s, and a delay that adds up what it is asked to wait.
+/// struct Frozen;
+/// impl Clock for Frozen {
+///     fn now_ms(&mut self) -> u64 {
+///         1_000
+///     }
+/// }
+/// struct Waited(u64);
+/// impl DelayNs for Waited {
+///     fn delay_ns(&mut self, ns: u32) {
+///         self.0 += u64::from(ns);
+///     }
+/// }
+///
+/// let map = IntersectionMap::paper();
+/// let keys = KeySet::derive(b"doc example");
+/// let actor = NativeActor::<N_MAX>::new(EMBEDDED_WEIGHTS.view());
+/// let mut rsu: Rsu<'_, _, N_MAX, E_MAX, 64> = Rsu::new(&map, actor, RsuConfig::default(), &[], keys.clone());
+///
+/// // Vehicle 7, 30 m before its stop line on path 1, reports under its own key.
+/// let ([x_m, y_m], heading_rad) = paper_paths()[1].pose_at(70.0);
+/// let report = VehicleReport {
+///     vehicle_id: 7,
+///     timestamp_ms: 1_000,
+///     path: 1,
+///     position_m: 70.0,
+///     x_m,
+///     y_m,
+///     heading_rad,
+///     speed_mps: 10.0,
+///     accel_mps2: 0.0,
+///     powertrain: Powertrain::Petrol,
+/// };
+/// let key = keys.vehicle_key(7);
+/// let frame = Frame::new(Sender::Vehicle(7), 1, Message::Report(report));
+/// let mut buf = [0u8; MAX_COBS_FRAME_LEN];
+/// let wire = encode_cobs_frame(&frame, Some(&key), &mut buf).expect("MAX_COBS_FRAME_LEN holds every frame");
+/// let mut link = MemoryLink::<1024, 1024>::new();
+/// link.receive(wire).map_err(RsuError::Link)?;
+///
+/// let mut delay = Waited(0);
+/// rsu.run(&mut link, &mut delay, &mut Frozen, Some(1))?;
+/// assert_eq!((rsu.stats().ticks, rsu.stats().reports, rsu.stats().advised), (1, 1, 1));
+/// assert_eq!(delay.0, 100_000_000); // the rest of the 100 ms period, in ns
+///
+/// let mut received = Vec::new();
+/// FrameAccumulator::<MAX_COBS_FRAME_LEN>::new()
+///     .feed(link.sent(), |frame| received.push(frame.map(|d| (d.frame.message, d.verify(&key)))));
+/// let [Ok((Message::Advisory(advisory), true))] = received[..] else {
+///     panic!("one advisory, tagged with vehicle 7's key: {received:?}")
+/// };
+/// assert_eq!(advisory.vehicle_id, 7);
+/// let AdvisoryKind::Accelerate { accel_mps2, valid_for_ms } = advisory.kind else { panic!("{advisory:?}") };
+/// assert!((EMBEDDED_WEIGHTS.a_min..=EMBEDDED_WEIGHTS.a_max).contains(&accel_mps2));
+/// assert_eq!(valid_for_ms, RsuConfig::default().advisory_valid_ms);
+/// # Ok(())
+/// # }
+/// # #[cfg(not(feature = "embedded-model"))]
+/// # fn main() {}
+/// ```
 pub struct Rsu<'m, P, const N: usize, const E: usize, const T: usize, S = Volatile> {
     map: &'m IntersectionMap,
     /// Half-width of the square that holds the map's paths, plus [`MAP_MARGIN_M`].

@@ -12,8 +12,9 @@
 //! Conflict zones are checked for every pair of vehicles whose paths have a conflict point, from the map, not
 //! only for the graph's crossing edges: the graph ends a crossing relation once a rear is past the centre-line
 //! point, but the zone, and the body, reach `radius` further (measured in SUMO: a left-turner standing with its
-//! rear 1.3 m past the point of a 62° crossing, no longer linked to the crossing left-turner waiting at its stop
-//! line, which was let start into its tail). A pair of which one is out of the zone constrains nothing.
+//! rear 1.3 m past the point of a 62° crossing is no longer linked to the crossing left-turner waiting at its
+//! stop line, and a check of the graph's edges alone lets that one start into its tail). A pair of which one
+//! is out of the zone constrains nothing.
 //! Headways come from the graph's same-lane edges.
 //!
 //! The shield corrects rather than only vetoes. Vehicles are decided one at a time, the one furthest along
@@ -26,20 +27,20 @@
 //! check (the shield remembers each advised vehicle), or braking at `fallback_decel` for a vehicle it has not
 //! advised before. The previous check left every advised pair safe, so if the vehicles did what they were
 //! told, every vehicle's reserve is still safe with every other reserve, and each vehicle always has an
-//! option: the plan of one check stays feasible at the next. (A shield that assumed every undecided vehicle
-//! could still brake hard lost that: measured in SUMO at 2400 veh/h, a vehicle told to brake gently into the
-//! junction could no longer stop for a crossing one a few ticks later, both were handed to their planners
-//! inside the junction, and they collided.)
+//! option: the plan of one check stays feasible at the next. (Assuming instead that every undecided vehicle
+//! can still brake hard loses that, measured in SUMO at 2400 veh/h: a vehicle told to brake gently into the
+//! junction can then no longer stop for a crossing one a few ticks later, both are handed to their planners
+//! inside the junction, and they collide.)
 //!
 //! **Keep clear.** For a vehicle not yet through the box its path's conflict zones span, the safe options
 //! that do not leave it stalled inside the box at the horizon's end come first (a box junction's rule: enter
 //! only to get through, and once in, do not stop there unless the others leave no choice). Stalled is at
 //! rest, or crawling or slowing at a speed that would not get it out within another horizon; a vehicle that
 //! gains speed is getting out. A vehicle standing in another movement's zone blocks it for as long as it
-//! stands; one that enters the first zone of its path and then stops for the next stands in the first. Four
-//! vehicles that had crawled into each other's zones at 0.2–2 m/s (holding a crawl never reaches the next
-//! zone within the horizon, so it looked safe and not at rest) were measured in SUMO blocking each other for
-//! good at 2400 veh/h.
+//! stands; one that enters the first zone of its path and then stops for the next stands in the first. A crawl
+//! counts as stalled because holding it never reaches the next zone within the horizon, so it would look safe
+//! and not at rest: four vehicles crawling into each other's zones at 0.2–2 m/s block each other for good
+//! (measured in SUMO at 2400 veh/h).
 //!
 //! **No safe option.** The continuation is only as exact as the vehicles' obedience and the horizon's end (a
 //! follower's plan checked over 3 s is not checked at 3.1 s; the headway check also asks that the follower
@@ -48,7 +49,7 @@
 //! re-planned at the coming checks, counted as deferred). Handing a vehicle to local planning is the last
 //! resort, and never happens inside the junction: a vehicle that entered under the RSU's advice is not
 //! protected by the right-of-way rules its own planner follows (measured in SUMO: two vehicles handed back
-//! inside the junction collided); there it gets the option that stays safe longest whatever it is (counted as
+//! inside the junction collide); there it gets the option that stays safe longest whatever it is (counted as
 //! held, which should never happen).
 //!
 //! A vehicle that plans locally (invalid output, or no option safe for the grace time before the junction)
@@ -286,8 +287,8 @@ impl<const N: usize> Shield<N> {
     /// `trajectory`, be left in it when the horizon ends without the motion to get out: at rest, or holding
     /// or losing speed (or gaining it below [`CRAWL_MPS`]) at a speed that would not take its rear past the
     /// box within another horizon. A vehicle that enters only zone A and then stops for zone B stands in A;
-    /// one that crawls in stands there too once its way is blocked: four vehicles that had crawled 3.5–6 m
-    /// in at 0.2–2 m/s, each into another's zone, were measured in SUMO blocking each other for good.
+    /// one that crawls in stands there too once its way is blocked: four vehicles crawling 3.5–6 m in at
+    /// 0.2–2 m/s, each into another's zone, block each other for good (measured in SUMO).
     fn stalls_in_the_box(&self, vehicle: &Vehicle, (first, last): (f32, f32), trajectory: &Trajectory) -> bool {
         if vehicle.s_m - VEHICLE_LENGTH_M >= last {
             return false; // through the box (or no zones): nothing to keep clear of
@@ -341,6 +342,47 @@ impl<const N: usize> Shield<N> {
 
     /// Checks `proposed` accelerations for the vehicles of `graph`, writing one verdict per node slot: the
     /// proposal, a safe alternative, or local planning (see the module docs).
+    ///
+    /// # Example
+    ///
+    /// Vehicle 1 follows vehicle 2 on path 1 with a 3 m gap, both at 10 m/s; vehicle 3 comes the other way on
+    /// path 7. The leader's proposal is safe and passes; the follower's full throttle would close the gap, so
+    /// it is told to hold its speed instead; vehicle 3's NaN becomes local planning.
+    ///
+    /// ```
+    /// use rsu_runtime::graph::{Graph, GraphError, VEHICLE_LENGTH_M, Vehicle};
+    /// use rsu_runtime::map::{IntersectionMap, paper_paths};
+    /// use rsu_runtime::message::{LocalPlanningReason, Powertrain};
+    /// use rsu_runtime::shield::{Shield, ShieldConfig, Verdict};
+    ///
+    /// # fn main() -> Result<(), GraphError> {
+    /// let map = IntersectionMap::paper();
+    /// let petrol = Powertrain::Petrol;
+    /// let vehicle = |id, path: u8, s_m| {
+    ///     let (xy_m, heading_rad) = paper_paths()[path as usize].pose_at(s_m);
+    ///     Vehicle { id, path, s_m, xy_m, heading_rad, speed_mps: 10.0, accel_mps2: 0.0, powertrain: petrol }
+    /// };
+    /// let follower_s_m = 50.0 - VEHICLE_LENGTH_M - 3.0;
+    /// let vehicles = [vehicle(1, 1, follower_s_m), vehicle(2, 1, 50.0), vehicle(3, 7, 30.0)];
+    /// let mut graph: Graph<4, 12> = Graph::new();
+    /// graph.build(&map, &vehicles, 0.5)?;
+    ///
+    /// let mut shield = Shield::<4>::new(ShieldConfig::new(map.speed_limit_mps(), -5.0, 5.0));
+    /// let mut verdicts = [Verdict::Advise(0.0); 4];
+    /// shield.check(&map, &graph, &[5.0, 1.0, f32::NAN, 0.0], &mut verdicts);
+    /// assert_eq!(
+    ///     verdicts,
+    ///     [
+    ///         Verdict::Advise(0.0),
+    ///         Verdict::Advise(1.0),
+    ///         Verdict::LocalPlanning(LocalPlanningReason::InvalidPolicyOutput),
+    ///         Verdict::LocalPlanning(LocalPlanningReason::OverCapacity), // a padding slot
+    ///     ]
+    /// );
+    /// assert_eq!(shield.substituted(), 1);
+    /// # Ok(())
+    /// # }
+    /// ```
     // Never inlined: its frame holds the predictions (11.7 KiB at N = 32); inlined into a caller's frame, that
     // space would stay reserved while the actor runs below it instead of taking turns with the actor's.
     #[inline(never)]
@@ -524,8 +566,8 @@ impl<const N: usize> Shield<N> {
         // Crossings: every other vehicle whose path has a conflict point with this one's, not only the graph's
         // crossing edges. The graph ends a crossing relation once a rear is past the centre-line point, but at
         // a shallow crossing the bodies overlap for a zone radius beyond it (measured in SUMO: a vehicle held at
-        // rest 1 m past such a point, hit by one the shield let go on the other path); `occupancy` already
-        // ends a vehicle's occupancy where its zone ends.
+        // rest 1 m past such a point is hit by one let go on the other path when only the edges are checked);
+        // `occupancy` already ends a vehicle's occupancy where its zone ends.
         let crossings = (0..graph.nodes().len()).filter(|&other| other != slot).filter_map(|other| {
             self.crossing_violation(map, graph, (slot, own), (other, p.motion(other, stage[other])))
         });
@@ -603,8 +645,8 @@ impl<const N: usize> Shield<N> {
             }
         }
         // Past the horizon: the follower must still be able to stop behind the leader should both brake at
-        // `fallback_decel` from where the horizon ends. Without it, a plan kept the gap for 3 s but not for
-        // 3.1, and the next check found the continuation unsafe with nothing left to do about it.
+        // `fallback_decel` from where the horizon ends. Without it, a plan could keep the gap for 3 s but not
+        // for 3.1, and the next check would find the continuation unsafe with nothing left to do about it.
         let end_speed = |t: &Trajectory| (t[HORIZON_STEPS] - t[HORIZON_STEPS - 1]) / self.config.dt_s;
         let stopping = |v: f32| v * v / (2.0 * self.config.fallback_decel_mps2);
         let (sl, sf) = (leader_t[HORIZON_STEPS], follower_t[HORIZON_STEPS]);

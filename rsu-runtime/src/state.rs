@@ -14,7 +14,7 @@
 //!   block it uses, and a restart continues from there, skipping what was left of it.
 //!
 //! A [`StateStore`] is where the two numbers live: flash on the roadside hardware, a file on a std host
-//! ([`FileStore`], feature `std`), nothing in simulation and tests ([`Volatile`]).
+//! (`FileStore`, feature `std`), nothing in simulation and tests ([`Volatile`]).
 
 /// Advisory sequence numbers reserved per write: one write every ~55 minutes at 32 advisories a tick,
 /// 10 ticks a second (9 600 writes a year, within a NOR flash sector's 10⁵ erase cycles for a decade).

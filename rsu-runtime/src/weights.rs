@@ -1,7 +1,7 @@
 //! The actor's parameters as a compact postcard blob, and their layout.
 //!
 //! The ONNX file is the single source of truth; the host tool (`sim-harness weights`, using
-//! [`crate::onnx`]) copies its initializers into a [`WeightBlob`], transposing every matrix into
+//! `crate::onnx`, feature `tract`) copies its initializers into a [`WeightBlob`], transposing every matrix into
 //! nalgebra's column-major order so the native kernels read them without copies. The blob is the postcard
 //! encoding of [`WeightBlob`]; [`ActorWeights::from_blob`] is a `const fn` that reads exactly that
 //! encoding, so firmware bakes the weights into flash at compile time (`include_bytes!`) with no decoder at

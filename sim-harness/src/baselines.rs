@@ -461,7 +461,7 @@ pub struct BaselineResult {
     /// Baseline name (`priority`, `allway_stop`, `traffic_light_actuated`, `fcfs`, …).
     pub name: String,
     /// Vehicles the scenario planned to depart within the duration (the offered demand; `None` where the
-    /// demand is drawn by SUMO, and in files written before it was recorded).
+    /// demand is drawn by SUMO, and in files that do not record it).
     #[serde(default)]
     pub planned: Option<usize>,
     /// Completed trips (collided or unfinished vehicles excluded): the served demand.
@@ -480,14 +480,14 @@ pub struct BaselineResult {
     pub fairness_gap_s: Option<f64>,
     /// Collision events.
     pub collisions: usize,
-    /// Total Poisson demand the baseline ran at, veh/h (`None` in files written before it was recorded: those
-    /// ran the paper's 1200).
+    /// Total Poisson demand the baseline ran at, veh/h (`None` in files that do not record it: those ran the
+    /// paper's 1200).
     #[serde(default)]
     pub demand_veh_h: Option<f64>,
-    /// Simulated seconds (`None` in files written before it was recorded).
+    /// Simulated seconds (`None` in files that do not record it).
     #[serde(default)]
     pub duration_s: Option<f64>,
-    /// Experiment seed (`None` in files written before it was recorded).
+    /// Experiment seed (`None` in files that do not record it).
     #[serde(default)]
     pub seed: Option<u64>,
 }

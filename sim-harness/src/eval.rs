@@ -69,7 +69,7 @@ pub struct EvalConfig {
     pub episodes: usize,
     /// Simulated seconds per run (paper scenario).
     pub duration_s: f64,
-    /// Total Poisson demand of the paper scenario, veh/h (absent from older reports: the paper's 1200).
+    /// Total Poisson demand of the paper scenario, veh/h (a report without the field reads as the paper's 1200).
     #[serde(default = "paper_demand")]
     pub demand_veh_h: f64,
     /// Experiment seed (the same demand for every ω).
@@ -87,12 +87,12 @@ pub struct EvalConfig {
     /// Keep each job's SUMO files.
     pub keep: bool,
     /// Run each job in sumo-gui for a person to watch: one job at a time (one window), and finished jobs are
-    /// rerun rather than reused, since there would be nothing to watch. Absent from older reports.
+    /// rerun rather than reused, since there would be nothing to watch. A report without the field reads as off.
     #[serde(default)]
     pub gui: bool,
     /// How the jobs talk to SUMO. With libsumo (SUMO in this process: ~10 ms to start a simulation where a
     /// TraCI child takes ~200 ms) the jobs run one at a time, SUMO's state being one per process. The traffic
-    /// is the same either way, so it is not part of a job's key. Absent from older reports (TraCI).
+    /// is the same either way, so it is not part of a job's key. A report without the field reads as TraCI.
     #[serde(default)]
     pub coupling: Coupling,
 }
@@ -177,7 +177,7 @@ pub struct JobKey {
     pub seed: u64,
     /// Simulated steps.
     pub horizon_steps: u32,
-    /// Total demand, veh/h (absent from older job files: the paper's 1200).
+    /// Total demand, veh/h (a job file without the field reads as the paper's 1200).
     #[serde(default = "paper_demand")]
     pub demand_veh_h: f64,
     /// Shield.
@@ -187,7 +187,7 @@ pub struct JobKey {
     /// Model label.
     pub model: String,
     /// Fingerprint of the harness's and the runtime's code and scenario files ([`CODE_FINGERPRINT`]): a job
-    /// run by other code (another shield, say) is rerun. Absent from older job files, which are never reused.
+    /// run by other code (another shield, say) is rerun. A job file without the field is never reused.
     #[serde(default)]
     pub code: String,
 }
@@ -235,8 +235,8 @@ pub struct JobResult {
     pub collisions: usize,
     /// Steps with a collision.
     pub crash_steps: usize,
-    /// When the run stalled ([`closed_loop::STALL_AFTER_S`]), s. (Absent from job files written before
-    /// stalls were detected.)
+    /// When the run stalled ([`closed_loop::STALL_AFTER_S`]), s. (`None` also in a job file that does not
+    /// record stalls.)
     #[serde(default)]
     pub stalled_at_s: Option<f64>,
     /// Finished trips.
@@ -331,7 +331,7 @@ pub struct OmegaRecord {
     /// Collision events per 1000 episodes.
     pub crashes_per_1000_episodes: f64,
     /// Episodes that stalled: vehicles in the network and no trip finished for
-    /// [`closed_loop::STALL_AFTER_S`] (a gridlock). (Absent from reports written before stalls were detected.)
+    /// [`closed_loop::STALL_AFTER_S`] (a gridlock). (0 also in a report that does not record stalls.)
     #[serde(default)]
     pub stalled_episodes: usize,
     /// Finished trips.

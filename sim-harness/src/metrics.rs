@@ -14,9 +14,9 @@ use serde::Serialize;
 /// CO₂ normalisation of `R_env`, mg/s: the reference's 50 g/s. A collision ends an episode, so the penalty
 /// must cost more than the discounted emission term of carrying on, or a policy for small ω learns that
 /// crashing is the cheapest way out: at γ = 0.99 a petrol mean of 4.5 g/s (measured, ω = 1) costs
-/// 4.5/50·100 ≈ 9 < 10. A scale of 5 g/s (tried first, to give both terms the same order) made that
-/// continuation cost ≈ 90: the trained policies crashed in 6 of 10 episodes at ω = 0 and only ω ≥ 0.9 were
-/// collision-free (`onnx/training/README.md`).
+/// 4.5/50·100 ≈ 9 < 10. A scale of 5 g/s (both terms of the same order) makes that continuation cost ≈ 90:
+/// policies trained with it crash in 6 of 10 episodes at ω = 0 and only ω ≥ 0.9 are collision-free
+/// (`onnx/training/README.md`).
 pub const CO2_SCALE_MG_S: f64 = 50_000.0;
 /// A vehicle slower than this counts as standing still, m/s.
 pub const STANDSTILL_MPS: f64 = 0.3;

@@ -950,7 +950,7 @@ pub fn boxplot_svg_keyed(title: &str, y_label: &str, groups: &[BoxGroup], key_na
 // Points with a linear fit
 // ---------------------------------------------------------------------------------------------------------------
 
-/// Scatter of (xs[i], ys[i]) with optional per-point labels, an optional dotted fit line `y = slope·x + intercept`
+/// Scatter of (`xs[i]`, `ys[i]`) with optional per-point labels, an optional dotted fit line `y = slope·x + intercept`
 /// and an optional shaded band given as (x, lo, hi) rows. Points have `class="point"`.
 #[allow(clippy::too_many_arguments)]
 pub fn fit_svg(

@@ -478,7 +478,7 @@ impl PlannedVehicle {
     }
 }
 
-/// The files [`write`] made and what they contain.
+/// The files [`write()`] made and what they contain.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ScenarioFiles {
     /// The output directory.
@@ -550,7 +550,7 @@ pub fn sumo_seed(seed: u64) -> u32 {
 }
 
 /// The seed of episode `episode` of an experiment: a deterministic function of both, distinct for distinct
-/// episodes with overwhelming probability. Pass it to [`write`] for that episode.
+/// episodes with overwhelming probability. Pass it to [`write()`] for that episode.
 pub fn episode_seed(experiment_seed: u64, episode: u64) -> u64 {
     let mut r = rng(experiment_seed, STREAM_EPISODE_SEEDS);
     r.set_word_pos(u128::from(episode) * 2);
