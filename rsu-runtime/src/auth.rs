@@ -111,8 +111,7 @@ impl core::fmt::Display for KeyError {
     }
 }
 
-#[cfg(feature = "std")]
-impl std::error::Error for KeyError {}
+impl core::error::Error for KeyError {}
 
 /// The RSU's keys: the master key the vehicle keys derive from, and the operator key.
 #[derive(Clone)]

@@ -163,8 +163,7 @@ impl core::fmt::Display for GraphError {
     }
 }
 
-#[cfg(feature = "std")]
-impl std::error::Error for GraphError {}
+impl core::error::Error for GraphError {}
 
 /// The typed graph, nodes in ascending vehicle id, edges sorted by (target, relation, source).
 #[derive(Clone, Debug)]

@@ -137,8 +137,7 @@ impl core::fmt::Display for MapError {
     }
 }
 
-#[cfg(feature = "std")]
-impl std::error::Error for MapError {}
+impl core::error::Error for MapError {}
 
 /// A validated intersection map with an O(1) conflict lookup.
 #[derive(Clone, Debug)]

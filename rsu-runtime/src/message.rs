@@ -288,8 +288,7 @@ impl core::fmt::Display for DecodeError {
     }
 }
 
-#[cfg(feature = "std")]
-impl std::error::Error for DecodeError {}
+impl core::error::Error for DecodeError {}
 
 fn in_range(value: f32, lo: f32, hi: f32) -> bool {
     // NaN fails both comparisons, infinities fail one.
@@ -390,6 +389,18 @@ pub enum EncodeError {
     /// The output buffer cannot hold the frame; [`MAX_COBS_FRAME_LEN`] always suffices.
     BufferTooSmall,
 }
+
+impl core::fmt::Display for EncodeError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            EncodeError::BufferTooSmall => {
+                write!(f, "output buffer too small for the frame ({MAX_COBS_FRAME_LEN} bytes always suffice)")
+            }
+        }
+    }
+}
+
+impl core::error::Error for EncodeError {}
 
 /// Splits a byte stream into COBS frames at 0x00 delimiters, in a fixed buffer.
 ///

@@ -212,6 +212,38 @@ pub enum Rejection {
     NotPersisted,
 }
 
+impl core::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            Rejection::Decode(e) => write!(f, "{e}"),
+            Rejection::Echo => write!(f, "an advisory sent to the RSU (it sends advisories, it does not take them)"),
+            Rejection::Unauthenticated => write!(f, "unauthenticated frame (all-zero tag)"),
+            Rejection::Tampered => write!(f, "tag does not verify under the sender's key"),
+            Rejection::WrongKey => write!(f, "authentic, but the sender may not send this message"),
+            Rejection::Replayed => write!(f, "replayed frame (sequence number not above the sender's last)"),
+            Rejection::NotFresh => write!(f, "timestamp outside the freshness window"),
+            Rejection::TableFull => write!(f, "new sender, and the tracking table is full"),
+            Rejection::UnknownPath => write!(f, "the report's path is not on the map"),
+            Rejection::Implausible(field) => write!(f, "implausible {field:?}: off the path or off the map"),
+            Rejection::TimeBackwards => write!(f, "timestamp earlier than the vehicle's last"),
+            Rejection::Jump => write!(f, "position jumped further than the vehicle could drive"),
+            Rejection::UnknownPolicy => write!(f, "SelectPolicy names a policy the RSU does not have"),
+            Rejection::NotPersisted => {
+                write!(f, "operator command refused: its sequence number could not be stored")
+            }
+        }
+    }
+}
+
+impl core::error::Error for Rejection {
+    fn source(&self) -> Option<&(dyn core::error::Error + 'static)> {
+        match self {
+            Rejection::Decode(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
 /// The latest accepted report of a vehicle.
 #[derive(Clone, Copy, Debug)]
 struct Track {
@@ -246,6 +278,22 @@ pub struct TickSummary {
 pub enum RsuError<E> {
     /// The link failed.
     Link(E),
+}
+
+impl<E: core::fmt::Display> core::fmt::Display for RsuError<E> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            RsuError::Link(e) => write!(f, "link failed: {e}"),
+        }
+    }
+}
+
+impl<E: core::error::Error + 'static> core::error::Error for RsuError<E> {
+    fn source(&self) -> Option<&(dyn core::error::Error + 'static)> {
+        match self {
+            RsuError::Link(e) => Some(e),
+        }
+    }
 }
 
 /// The roadside unit: map `'m`, policy `P`, at most `N` controlled vehicles and `E` edges, `T` tracked
@@ -807,6 +855,21 @@ mod tests {
     use crate::auth::Key;
     use crate::map::paper_paths;
     use crate::message::{MAX_FRAME_LEN, Powertrain};
+
+    #[test]
+    fn rejections_and_tick_errors_are_errors_that_name_their_cause() {
+        use core::error::Error as _;
+        use std::string::ToString;
+        let decode = Rejection::Decode(DecodeError::Framing);
+        let boxed: Box<dyn core::error::Error> = Box::new(decode);
+        assert_eq!(boxed.to_string(), "broken COBS framing");
+        assert_eq!(decode.source().map(|e| e.to_string()).as_deref(), Some("broken COBS framing"));
+        assert_eq!(Rejection::Replayed.source().map(|e| e.to_string()), None);
+        assert!(Rejection::Implausible(Field::Position).to_string().contains("Position"));
+        let link = RsuError::Link(crate::link::LinkFull);
+        assert!(link.to_string().starts_with("link failed: "), "{link}");
+        assert!(link.source().is_some());
+    }
 
     /// A policy that proposes a constant, to test the loop without weights.
     struct Constant(f32);

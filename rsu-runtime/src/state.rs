@@ -81,6 +81,8 @@ impl core::fmt::Display for StateFormatError {
     }
 }
 
+impl core::error::Error for StateFormatError {}
+
 impl PersistentState {
     /// The record a store keeps: magic `RSUS`, format version, then both numbers little-endian.
     pub fn to_bytes(&self) -> [u8; STATE_LEN] {

@@ -174,8 +174,7 @@ impl core::fmt::Display for BlobError {
     }
 }
 
-#[cfg(feature = "std")]
-impl std::error::Error for BlobError {}
+impl core::error::Error for BlobError {}
 
 /// FNV-1a over the little-endian bytes of `params`.
 pub const fn checksum(params: &[f32]) -> u32 {
