@@ -4,6 +4,7 @@ runtime reading weights out of the ONNX file, and tract running the file itself)
 
     python -m model_export.adversarial make  --model onnx/pareto.onnx --out results/adversarial
     python -m model_export.adversarial sweep --model onnx/pareto.onnx --out results/adversarial [--harness H]
+        [--sumo traci|libsumo] [--backend native|tract]... [--duration S]
 
 The actor ends in `a = mid + half·tanh(decoder(z))` (`networks.Actor`), with `decoder` a linear layer from the
 head's 64 features to one scalar per vehicle. Editing only the decoder's initializers gives:
@@ -27,6 +28,7 @@ fallback entries. Nothing here judges the runs; the figures are the harness's `r
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import subprocess
@@ -177,18 +179,27 @@ class Outcome:
 
 
 def run_one(harness: Path, out: Path, policy: str, backend: str, demand: float, model: Path,
-            duration_s: float = DURATION_S) -> Outcome:
-    """`sim-harness run` of one policy (an edited model, or a runtime adversary wrapping `model`)."""
+            duration_s: float = DURATION_S, sumo: str = "traci") -> Outcome:
+    """`sim-harness run` of one policy (an edited model, or a runtime adversary wrapping `model`). A run whose
+    `out` already holds the `run.json` of the same command and model bytes is read, not rerun, so an interrupted
+    sweep resumes."""
     command = [str(harness), "run", "--scenario", "paper", "--demand", f"{demand:g}", "--duration",
                f"{duration_s:g}", "--seed", str(SEED), "--omega", str(OMEGA), "--shield", "on", "--liveness", "on",
-               "--backend", backend, "--out", str(out)]
+               "--backend", backend, "--sumo", sumo, "--out", str(out), "--model", str(model)]
     if policy in RUNTIME_ADVERSARIES:
-        command += ["--model", str(model), "--adversary", policy]
-    else:
-        command += ["--model", str(model)]
-    done = subprocess.run(command, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise AdversarialError(f"{' '.join(command)} exited {done.returncode}: {done.stderr.strip()[-2000:]}")
+        command += ["--adversary", policy]
+    try:
+        model_digest = hashlib.sha256(model.read_bytes()).hexdigest()
+    except OSError as error:
+        raise AdversarialError(f"{model}: {error}") from None
+    key = {"command": command, "model_sha256": model_digest}
+    done_marker = out / "adversarial-run.json"
+    finished = done_marker.is_file() and json.loads(done_marker.read_text()) == key
+    if not finished:
+        done = subprocess.run(command, capture_output=True, text=True, check=False)
+        if done.returncode != 0:
+            raise AdversarialError(f"{' '.join(command)} exited {done.returncode}: {done.stderr.strip()[-2000:]}")
+        export.atomic_write_bytes(done_marker, (json.dumps(key, indent=2) + "\n").encode())
     record: dict[str, Any] = json.loads((out / "run.json").read_text())
     return Outcome(policy=policy, backend=backend, demand_veh_h=demand, planned=record["planned"],
                    departed=record["departed"], trips=record["trips"],
@@ -210,8 +221,9 @@ def table(outcomes: Sequence[Outcome]) -> str:
 
 
 def sweep(base_path: Path, out: Path, harness: Path, backends: Sequence[str] = ("native", "tract"),
-          duration_s: float = DURATION_S) -> list[Outcome]:
-    """Every adversary at every demand on every backend (the runtime adversaries on the native one)."""
+          duration_s: float = DURATION_S, sumo: str = "traci") -> list[Outcome]:
+    """Every adversary at every demand on every backend (the runtime adversaries on the native one); finished
+    runs are kept and reused when the sweep is rerun."""
     models = make(base_path, out)
     outcomes = []
     for demand in DEMANDS:
@@ -219,7 +231,7 @@ def sweep(base_path: Path, out: Path, harness: Path, backends: Sequence[str] = (
             for backend in backends if policy in KINDS else ("native",):
                 model = models.get(policy, base_path)
                 where = out / "runs" / f"{policy}-{backend}-{demand:.0f}"
-                outcome = run_one(harness, where, policy, backend, demand, model, duration_s)
+                outcome = run_one(harness, where, policy, backend, demand, model, duration_s, sumo)
                 print(f"{policy} {backend} {demand:.0f} veh/h: {outcome.trips}/{outcome.planned} served, "
                       f"{outcome.collisions} collisions, stall {outcome.stalled_at_s}", flush=True)
                 outcomes.append(outcome)
@@ -242,6 +254,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
             sub.add_argument("--duration", type=float, default=DURATION_S, help="simulated s per run")
             sub.add_argument("--backend", action="append", choices=("native", "tract"), default=None,
                              help="backends for the edited models (default both)")
+            sub.add_argument("--sumo", choices=("traci", "libsumo"), default="traci",
+                             help="how the harness runs SUMO (libsumo needs a harness built with it)")
     args = parser.parse_args(argv)
     if args.command == "sweep" and not (math.isfinite(args.duration) and args.duration > 0):
         parser.error(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -256,7 +270,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"{kind}: {path}")
         else:
             harness = args.harness if args.harness is not None else default_harness()
-            sweep(args.model, args.out, harness, tuple(args.backend or ("native", "tract")), args.duration)
+            sweep(args.model, args.out, harness, tuple(args.backend or ("native", "tract")), args.duration,
+                  args.sumo)
             print(f"wrote {args.out / 'adversarial.md'} and adversarial.json")
     except AdversarialError as error:
         print(f"adversarial: {error}", file=sys.stderr)

@@ -87,6 +87,20 @@ def test_the_harness_runs_an_edited_model_behind_the_shield_and_fallback(tmp_pat
 
 
 @needs_harness
+def test_a_rerun_sweep_reads_finished_runs_instead_of_rerunning_them(tmp_path: Path) -> None:
+    calls = tmp_path / "calls"
+    wrapper = tmp_path / "harness.sh"
+    wrapper.write_text(f'#!/bin/sh\necho run >> "{calls}"\nexec "{HARNESS}" "$@"\n')
+    wrapper.chmod(0o755)
+    models = adversarial.make(SHIPPED, tmp_path, scene_count=2)
+    first = adversarial.run_one(wrapper, tmp_path / "run", "hold", "native", 1200.0, models["hold"], duration_s=20.0)
+    again = adversarial.run_one(wrapper, tmp_path / "run", "hold", "native", 1200.0, models["hold"], duration_s=20.0)
+    assert again == first and calls.read_text().count("run") == 1
+    longer = adversarial.run_one(wrapper, tmp_path / "run", "hold", "native", 1200.0, models["hold"], duration_s=30.0)
+    assert longer.planned > first.planned and calls.read_text().count("run") == 2  # another command: rerun
+
+
+@needs_harness
 def test_the_cli_reports_a_failing_run(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-m", "model_export.adversarial", "sweep",
                            "--model", str(tmp_path / "missing.onnx"), "--out", str(tmp_path), "--harness",
