@@ -27,7 +27,8 @@ from model_export import contract
 from model_export.graphs import EDGE_DTYPE, CompactGraph, pack
 from model_export.learners import ParallelLearners
 from model_export.replay import Batch, ReplayBuffer
-from model_export.td3 import TD3, TD3Config
+from model_export.td3 import TD3Config
+from model_export.td3_fast import FastTD3
 
 BUDGET_MS = 11.0
 
@@ -108,7 +109,7 @@ def sampled_updates(graphs: Sequence[CompactGraph], next_graphs: Sequence[Compac
                    np.array([0.5, -0.2, 0.0]), state.omega, following, False)
     size = len(graphs)
     config = TD3Config(batch_size=size)
-    lone = TD3(config, seed=0)
+    lone = FastTD3(config, seed=0)
 
     def per_update(update: Callable[[], object]) -> tuple[float, float]:
         median, fastest = timing_ms(lambda: (update(), update()), repeats)
@@ -116,15 +117,15 @@ def sampled_updates(graphs: Sequence[CompactGraph], next_graphs: Sequence[Compac
 
     rows = {"sample + update, 1 learner": per_update(lambda: lone.update(buffer.sample(size, rng)))}
     if learners > 1:
-        with ParallelLearners(TD3(config, seed=0), buffer, learners, torch.get_num_threads()) as parallel:
+        with ParallelLearners(FastTD3(config, seed=0), buffer, learners, torch.get_num_threads()) as parallel:
             rows[f"sample + update, {learners} learners"] = per_update(lambda: parallel.update(size, rng))
     return rows
 
 
 def bench(name: str, graphs: Sequence[CompactGraph], next_graphs: Sequence[CompactGraph],
           repeats: int, learners: int) -> dict[str, tuple[float, ...]]:
-    """The trainer's own update (`TD3.update`) on one fixed batch; the policy delay is steered by the counter."""
-    agent = TD3(TD3Config(batch_size=len(graphs)), seed=0)
+    """The trainer's own update (`FastTD3.update`) on one fixed batch; the policy delay is steered by the counter."""
+    agent = FastTD3(TD3Config(batch_size=len(graphs)), seed=0)
     rng = torch.Generator().manual_seed(0)
     states = pack(graphs)
     batch = Batch(states=states, actions=torch.rand(states.num_nodes, generator=rng) * 10 - 5,

@@ -18,10 +18,11 @@ How, for `learners` processes (this one is learner 0 and owns the agent and the 
   gathers its own (the first) share; in a training run learner 0 also acts and steps the environment while the
   others work, so it may take a smaller share (`lead_share`), though the others also store every transition
   into their mirrors and an equal split measured fastest on 2 cores (model-export/README.md);
-- every learner runs `TD3.update` on its share with the whole minibatch's size and a `reduce` that sums the flat
-  gradient buffer (`td3.FlatGradients`) over the learners through shared memory: each writes its row, all meet
-  at a barrier (pipes), each sums the rows with the same operation, so every learner gets the same bits, takes
-  the same optimizer step and keeps the same parameters (checked with the mirrors' sizes: `check_in_step`);
+- every learner runs `FastTD3.update` on its share with the whole minibatch's size and a `reduce` that sums the
+  flat gradient buffer (`td3_fast.FlatGradients`) over the learners through shared memory: each writes its row,
+  all meet at a barrier (pipes), each sums the rows with the same operation, so every learner gets the same bits,
+  takes the same optimizer step and keeps the same parameters (checked with the mirrors' sizes:
+  `check_in_step`);
 - the shared rows alternate between two sets (reduction k uses set k mod 2): a learner writes set k mod 2 only
   after barrier k − 1, which nobody passes before every learner has read reduction k − 2 out of that set.
 
@@ -48,6 +49,7 @@ import torch.multiprocessing
 from model_export.graphs import CompactGraph
 from model_export.replay import ReplayBuffer, Transitions
 from model_export.td3 import TD3, TD3Config, UpdateInfo
+from model_export.td3_fast import FastTD3
 
 BARRIER_TIMEOUT_S = 300.0
 """How long a learner waits for the others inside one update (a paper-scenario update takes ~0.2 s)."""
@@ -117,7 +119,7 @@ def _learner_main(rank: int, control: Connection, sync: Connection, rows: torch.
     to store, an update on slots of the buffer, a digest) until told to stop."""
     try:
         torch.set_num_threads(threads)
-        agent = TD3(TD3Config(**config), a_min=bounds[0], a_max=bounds[1])
+        agent = FastTD3(TD3Config(**config), a_min=bounds[0], a_max=bounds[1])
         agent.load_state_dict(state)
         replay = ReplayBuffer.load(Path(replay_file)) if replay_file is not None else ReplayBuffer(replay_capacity)
         reduce = _SharedSum(rank, rows, [sync], lambda: "learner 0 (the trainer) has stopped")
@@ -184,7 +186,7 @@ class ParallelLearners:
     learners a smaller share keeps both cores busier.
     """
 
-    def __init__(self, agent: TD3, replay: ReplayBuffer, learners: int, threads: int = 1,
+    def __init__(self, agent: FastTD3, replay: ReplayBuffer, learners: int, threads: int = 1,
                  lead_share: float | None = None) -> None:
         if learners < 2:
             raise ValueError(f"ParallelLearners needs at least 2 learners, got {learners}")

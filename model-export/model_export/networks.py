@@ -225,8 +225,9 @@ def trunk_backward(grad: torch.Tensor, params: Sequence[torch.Tensor], inputs: T
 
 class _PackedTrunk(torch.autograd.Function):
     """GraphTrunk's packed pass with its backward written out, in C++ (`csrc/packed_trunk.cpp`, the arithmetic
-    of the module docs), as an autograd function (the TD3 update calls `trunk_forward` / `trunk_backward`
-    directly and chains the gradients itself; this wrapper serves everything else and the gradient checks).
+    of the module docs), as an autograd function (the trainer's TD3 update, `td3_fast`, calls `trunk_forward` /
+    `trunk_backward` directly and chains the gradients itself; this wrapper serves everything else: the
+    reference update `td3.TD3`, the gradient checks).
 
     Why by hand: the update is bound by per-op cost. Autograd would record and replay ~120 ops per pass, each
     with a node, saved tensors and an accumulation; written out, the backward skips what is not needed (the

@@ -52,6 +52,7 @@ model_export.bench_networks` times the parts).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
 import io
@@ -62,10 +63,10 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -78,7 +79,8 @@ from model_export.networks import Actor
 from model_export.replay import ReplayBuffer, Transitions
 from model_export.scenes import Scene, random_scene
 from model_export.serve_client import SUMO_COUPLINGS
-from model_export.td3 import TD3, TD3Config
+from model_export.td3 import TD3, TD3Config, UpdateInfo
+from model_export.td3_fast import FastTD3
 
 EVAL_SEED = 7919
 """Seed of every in-training evaluation: the same traffic each time, so evaluations compare policies only.
@@ -95,7 +97,7 @@ both round in their own summation order, each about as far from the exact result
 follow the weights' growth (a reference-scenario run reaches 1.4e-4 on outputs of ~3.5 m/s² by 200k steps); an
 export bug (a wrong weight, a missing bias) is orders of magnitude above either."""
 CHECKPOINT_VERSION = 2
-"""2: the optimizers' state is one flat buffer per network (td3.FlatAdam); 1 was torch.optim.Adam's."""
+"""2: the optimizers' state is one flat buffer per network (td3_fast.FlatAdam); 1 was torch.optim.Adam's."""
 TRAINING_COLUMNS = ("step", "wall_s", "episodes", "hypervolume", "front_size", "collisions", "crash_steps",
                     "critic_loss", "actor_loss", "updates", "eval_wall_s", "best", "act_s", "env_s", "learn_s",
                     "learn_wait_s")
@@ -312,6 +314,43 @@ def evaluate(agent: TD3, step: int, args: argparse.Namespace, harness: Path) -> 
     )
 
 
+# ----- the loop's timing: where its wall time goes ---------------------------------------------------------
+
+
+@dataclass
+class PhaseTimes:
+    """Wall time (s) by phase of the loop: `act` choosing the actions, `env` in `env.step`, `learn` drawing the
+    minibatch, storing the transition and the update, and `learn_wait`, of `learn`, learner 0 waiting at the
+    gradient barriers for the other learners. Summed per step, per progress line, per episode and per
+    evaluation interval (`RunState`'s act_s, env_s, learn_s, learn_wait_s)."""
+
+    act: float = 0.0
+    env: float = 0.0
+    learn: float = 0.0
+    learn_wait: float = 0.0
+
+    @contextlib.contextmanager
+    def timing(self, phase: Literal["act", "env", "learn"]) -> Iterator[None]:
+        """Adds the wall time of the `with` block to `phase`."""
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            setattr(self, phase, getattr(self, phase) + (time.perf_counter() - started))
+
+    def add(self, other: PhaseTimes) -> None:
+        self.act += other.act
+        self.env += other.env
+        self.learn += other.learn
+        self.learn_wait += other.learn_wait
+
+    def per_step_ms(self, steps: int) -> tuple[float, float, float, float]:
+        """(act, env, learn, learn_wait) in ms per step over `steps` steps."""
+        act, env, learn, learn_wait = (1e3 * seconds / max(steps, 1)
+                                       for seconds in (self.act, self.env, self.learn, self.learn_wait))
+        return act, env, learn, learn_wait
+
+
 # ----- run state, logs and checkpoints ---------------------------------------------------------------------
 
 
@@ -339,6 +378,24 @@ class RunState:
     learn_wait_s: float = 0.0
     training_rows: list[dict[str, Any]] = field(default_factory=list)
     episode_rows: list[dict[str, Any]] = field(default_factory=list)
+
+    def add_update(self, update: UpdateInfo) -> None:
+        self.critic_loss_sum += update.critic_loss
+        self.critic_loss_count += 1
+        if update.actor_loss is not None:
+            self.actor_loss_sum += update.actor_loss
+            self.actor_loss_count += 1
+
+    def add_times(self, times: PhaseTimes) -> None:
+        self.act_s += times.act
+        self.env_s += times.env
+        self.learn_s += times.learn
+        self.learn_wait_s += times.learn_wait
+
+    def start_interval(self) -> None:
+        """After an evaluation: the losses and phase times of the next interval start from nothing."""
+        self.critic_loss_sum, self.critic_loss_count, self.actor_loss_sum, self.actor_loss_count = 0.0, 0, 0.0, 0
+        self.act_s, self.env_s, self.learn_s, self.learn_wait_s = 0.0, 0.0, 0.0, 0.0
 
 
 def atomic_write_csv(path: Path, columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> None:
@@ -440,7 +497,7 @@ def train(args: argparse.Namespace) -> RunState:
     out.mkdir(parents=True, exist_ok=True)
     print(f"[train] run directory: {out.resolve()}", file=sys.stderr)
     config = TD3Config(batch_size=args.batch_size, start_steps=args.start_steps)
-    agent = TD3(config, seed=args.seed)
+    agent = FastTD3(config, seed=args.seed)  # td3.TD3's update, written for speed
     # One generator for ω, random start actions, exploration noise and minibatch sampling: one state to save.
     rng = np.random.default_rng(args.seed)
     if args.resume:
@@ -485,8 +542,7 @@ def train(args: argparse.Namespace) -> RunState:
             board.scalars(run.step, {"eval/hypervolume": result.hypervolume, "eval/front_size": result.front_size,
                                      "eval/collisions": result.collisions, "eval/crash_steps": result.crash_steps,
                                      "eval/wall_s": result.wall_s, "eval/best": int(is_best)})
-        run.critic_loss_sum, run.critic_loss_count, run.actor_loss_sum, run.actor_loss_count = 0.0, 0, 0.0, 0
-        run.act_s, run.env_s, run.learn_s, run.learn_wait_s = 0.0, 0.0, 0.0, 0.0
+        run.start_interval()
         run.next_eval = (run.step // args.eval_every + 1) * args.eval_every
         print(f"[train] eval at step {run.step}: hypervolume {result.hypervolume:.4f}, front {result.front_size}, "
               f"collisions {result.collisions}{' (best)' if is_best else ''}, {result.wall_s:.1f} s",
@@ -537,9 +593,7 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
     """Episodes until `args.steps`: acting, storing, one update per step after the start steps, evaluations,
     checkpoints; each episode's figures to `board` when given."""
     a_min, a_max = agent.a_min, agent.a_max
-    last_progress = time.perf_counter()
-    steps_at_progress = run.step
-    phases = np.zeros(4)  # act, env, learn (and of it waiting) seconds since the last progress line
+    progress = Progress(run.step)
     while run.step < args.steps:
         # ---- one episode: one ω, one scenario seed ----
         episode_started = time.perf_counter()
@@ -552,79 +606,44 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
         # For the board only: the episode's update figures (sums, counts) and phase times.
         updates = np.zeros(4)  # critic loss, Q, TD target sums; update count
         actor_updates = np.zeros(2)  # actor loss sum, count
-        episode_phases = np.zeros(3)
+        episode_times = PhaseTimes()
         done = False
         while not done:
             n = state.num_nodes
-            fetch_started = time.perf_counter()
-            # This step's update samples the buffer as it stands before the step: drawn (and, with several
-            # learners, handed out) now, the other learners work on their shares while this one acts.
-            prefetched: Prefetched | Transitions | None = None
-            updating = run.step >= args.start_steps and (run.step - args.start_steps) % args.update_every == 0
-            if updating and len(buffer) > 0:
-                prefetched = (learners.prefetch(args.batch_size, rng, vehicles=args.batch_vehicles)
-                              if learners is not None
-                              else buffer.gather(buffer.draw_minibatch(args.batch_size, rng, args.batch_vehicles)))
-            started = time.perf_counter()
-            if run.step < args.start_steps:
-                actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
-            else:
-                actions = agent.act(state, rng)
-            full = np.zeros(contract.N_MAX, np.float32)  # the env's action space: one value per slot
-            full[:n] = actions
-            acted = time.perf_counter()
-            observation, reward, terminated, truncated, info = env.step(full)
-            next_state = to_graph(observation)
-            stepped = time.perf_counter()
-            if n > 0:  # with no vehicle there was no decision to learn from (the learners' mirrors too)
-                (learners or buffer).add(state, actions, reward, omega, next_state, terminated)
-            run.step += 1
-            waited = 0.0
-            if prefetched is not None:
-                if isinstance(prefetched, Prefetched):
-                    assert learners is not None
-                    waited = learners.wait_s
-                    update = learners.complete(prefetched)
-                    waited = learners.wait_s - waited
+            times = PhaseTimes()
+            with times.timing("learn"):
+                # This step's update samples the buffer as it stands before the step: drawn (and, with several
+                # learners, handed out) now, the other learners work on their shares while this one acts.
+                prefetched = prefetch_update(args, run, buffer, learners, rng)
+            with times.timing("act"):
+                if run.step < args.start_steps:
+                    actions = rng.uniform(a_min, a_max, size=n).astype(np.float32)
                 else:
-                    update = agent.update(prefetched.to_batch())
-                run.critic_loss_sum += update.critic_loss
-                run.critic_loss_count += 1
-                updates += (update.critic_loss, update.q_mean, update.target_mean, 1)
-                if update.actor_loss is not None:
-                    run.actor_loss_sum += update.actor_loss
-                    run.actor_loss_count += 1
-                    actor_updates += (update.actor_loss, 1)
-            learned = time.perf_counter()
-            learning = (started - fetch_started) + (learned - stepped)
-            run.act_s += acted - started
-            run.env_s += stepped - acted
-            run.learn_s += learning
-            run.learn_wait_s += waited
-            phases += (acted - started, stepped - acted, learning, waited)
-            episode_phases += (acted - started, stepped - acted, learning)
+                    actions = agent.act(state, rng)
+                full = np.zeros(contract.N_MAX, np.float32)  # the env's action space: one value per slot
+                full[:n] = actions
+            with times.timing("env"):
+                observation, reward, terminated, truncated, info = env.step(full)
+                next_state = to_graph(observation)
+            with times.timing("learn"):
+                if n > 0:  # with no vehicle there was no decision to learn from (the learners' mirrors too)
+                    (learners or buffer).add(state, actions, reward, omega, next_state, terminated)
+                run.step += 1
+                if prefetched is not None:
+                    update, times.learn_wait = complete_update(agent, learners, prefetched)
+                    run.add_update(update)
+                    updates += (update.critic_loss, update.q_mean, update.target_mean, 1)
+                    if update.actor_loss is not None:
+                        actor_updates += (update.actor_loss, 1)
+            run.add_times(times)
+            episode_times.add(times)
             totals += reward
             episode_return += float(scalarise(reward, omega))
             collisions += int(info["collisions"])
             arrivals += int(info["arrivals"])
             state = next_state
             done = terminated or truncated
-
-            now = time.perf_counter()
-            if now - last_progress >= PROGRESS_EVERY_S:
-                steps = run.step - steps_at_progress
-                rate = steps / (now - last_progress)
-                act_ms, env_ms, learn_ms, wait_ms = 1e3 * phases / max(steps, 1)
-                last = run.training_rows[-1] if run.training_rows else None
-                last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
-                             f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
-                waiting = f" of which waiting for learners {wait_ms:.1f} ms" if learners is not None else ""
-                eta_h = max(args.steps - run.step, 0) / rate / 3600 if rate > 0 else math.inf
-                print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s, ~{eta_h:.1f} h to go at this rate "
-                      f"(per step: act {act_ms:.1f} ms, env {env_ms:.1f} ms, learn {learn_ms:.1f} ms{waiting}), "
-                      f"episodes {run.episodes}, buffer {len(buffer)}; {last_text}", file=sys.stderr)
-                last_progress, steps_at_progress = now, run.step
-                phases[:] = 0.0
+            progress.step(times, args, run, len(buffer), learners is not None)
 
         run.episodes += 1
         run.episode_rows.append({
@@ -636,7 +655,7 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
         })
         if board is not None:
             steps = run.step - start_step
-            act_ms, env_ms, learn_ms = 1e3 * episode_phases / max(steps, 1)
+            act_ms, env_ms, learn_ms, _ = episode_times.per_step_ms(steps)
             board.scalars(run.step, {
                 "episode/return": episode_return, "episode/r_eff": totals[0], "episode/r_env": totals[1],
                 "episode/r_saf": totals[2], "episode/omega": omega, "episode/steps": steps,
@@ -654,6 +673,60 @@ def run_episodes(args: argparse.Namespace, agent: TD3, env: IntersectionEnv, rng
             evaluate_and_checkpoint()
         elif run.step >= args.steps or checkpoint_due(time.perf_counter() - episode_started):
             checkpoint()
+
+
+def prefetch_update(args: argparse.Namespace, run: RunState, buffer: ReplayBuffer,
+                    learners: ParallelLearners | None, rng: np.random.Generator) -> Prefetched | Transitions | None:
+    """The minibatch of this step's update (None when the step has none): one update per `--update-every`
+    steps after the start steps, drawn from the buffer as it stands, and with several learners handed out."""
+    updating = run.step >= args.start_steps and (run.step - args.start_steps) % args.update_every == 0
+    if not updating or len(buffer) == 0:
+        return None
+    if learners is not None:
+        return learners.prefetch(args.batch_size, rng, vehicles=args.batch_vehicles)
+    return buffer.gather(buffer.draw_minibatch(args.batch_size, rng, args.batch_vehicles))
+
+
+def complete_update(agent: TD3, learners: ParallelLearners | None,
+                    prefetched: Prefetched | Transitions) -> tuple[UpdateInfo, float]:
+    """The TD3 update on a prefetched minibatch, and the seconds learner 0 waited in it for the others."""
+    if isinstance(prefetched, Prefetched):
+        assert learners is not None
+        waited = learners.wait_s
+        update = learners.complete(prefetched)
+        return update, learners.wait_s - waited
+    return agent.update(prefetched.to_batch()), 0.0
+
+
+class Progress:
+    """The progress line on stderr, every `PROGRESS_EVERY_S`: steps/s, time to go and the phase times per step
+    since the previous line."""
+
+    def __init__(self, step: int) -> None:
+        self._restart(step, time.perf_counter())
+
+    def _restart(self, step: int, now: float) -> None:
+        self.started, self.steps_at_start, self.times = now, step, PhaseTimes()
+
+    def step(self, times: PhaseTimes, args: argparse.Namespace, run: RunState, buffered: int,
+             parallel: bool) -> None:
+        """Count one step's phase times; print the line when it is due."""
+        self.times.add(times)
+        now = time.perf_counter()
+        if now - self.started < PROGRESS_EVERY_S:
+            return
+        steps = run.step - self.steps_at_start
+        rate = steps / (now - self.started)
+        act_ms, env_ms, learn_ms, wait_ms = self.times.per_step_ms(steps)
+        last = run.training_rows[-1] if run.training_rows else None
+        last_text = (f"last eval step {last['step']}: hv {last['hypervolume']:.4f}, front "
+                     f"{last['front_size']}, collisions {last['collisions']}" if last else "no eval yet")
+        waiting = f" of which waiting for learners {wait_ms:.1f} ms" if parallel else ""
+        eta_h = max(args.steps - run.step, 0) / rate / 3600 if rate > 0 else math.inf
+        print(f"[train] step {run.step}/{args.steps}, {rate:.0f} steps/s, ~{eta_h:.1f} h to go at this rate "
+              f"(per step: act {act_ms:.1f} ms, env {env_ms:.1f} ms, learn {learn_ms:.1f} ms{waiting}), "
+              f"episodes {run.episodes}, buffer {buffered}; {last_text}", file=sys.stderr)
+        self._restart(run.step, now)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -8,7 +8,7 @@ import torch
 
 from model_export.learners import LearnerError, ParallelLearners, split_minibatch
 from model_export.replay import ReplayBuffer
-from model_export.td3 import TD3
+from model_export.td3_fast import FastTD3
 from tests.transitions import fill, small_config
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -27,7 +27,7 @@ def test_two_learners_give_one_learners_update(buffer: ReplayBuffer, lead_share:
     critic-only and the delayed actor updates alike, for equal and unequal shares, and the learners stay
     bit-identical to each other."""
     config = small_config()
-    lone, shared = TD3(config, seed=11), TD3(config, seed=11)
+    lone, shared = FastTD3(config, seed=11), FastTD3(config, seed=11)
     lone_rng, shared_rng = np.random.default_rng(3), np.random.default_rng(3)
     with ParallelLearners(shared, buffer, learners=2, lead_share=lead_share) as learners:
         for _ in range(4):
@@ -56,7 +56,7 @@ def test_two_learners_share_a_minibatch_sized_by_vehicles(buffer: ReplayBuffer) 
     """With `vehicles`, the learners split the minibatch `draw_by_vehicles` gives, and update as one learner
     would on it."""
     config = small_config()
-    lone, shared = TD3(config, seed=4), TD3(config, seed=4)
+    lone, shared = FastTD3(config, seed=4), FastTD3(config, seed=4)
     lone_rng, shared_rng = np.random.default_rng(8), np.random.default_rng(8)
     with ParallelLearners(shared, buffer, learners=2) as learners:
         for _ in range(2):
@@ -68,7 +68,7 @@ def test_two_learners_share_a_minibatch_sized_by_vehicles(buffer: ReplayBuffer) 
 
 def test_an_odd_minibatch_splits_and_a_too_small_one_is_refused(buffer: ReplayBuffer) -> None:
     config = small_config()
-    lone, shared = TD3(config, seed=2), TD3(config, seed=2)
+    lone, shared = FastTD3(config, seed=2), FastTD3(config, seed=2)
     with ParallelLearners(shared, buffer, learners=2) as learners:
         assert [len(s) for s in learners.shares(np.arange(3))] == [2, 1]
         expected = lone.update(buffer.sample(3, np.random.default_rng(0)))
@@ -88,7 +88,7 @@ def test_minibatch_shares() -> None:
     assert [len(s) for s in split_minibatch(slots, 3, 0.99)] == [8, 1, 1]
     assert np.array_equal(np.concatenate(split_minibatch(slots, 3, 0.4)), slots)
     with pytest.raises(ValueError, match="lead_share must be a fraction strictly between 0 and 1"):
-        ParallelLearners(TD3(small_config()), ReplayBuffer(10), learners=2, lead_share=1.0)
+        ParallelLearners(FastTD3(small_config()), ReplayBuffer(10), learners=2, lead_share=1.0)
 
 
 def test_a_prefetched_minibatch_is_the_buffer_as_it_was(buffer: ReplayBuffer) -> None:
@@ -97,7 +97,7 @@ def test_a_prefetched_minibatch_is_the_buffer_as_it_was(buffer: ReplayBuffer) ->
     small = ReplayBuffer(40)
     fill(small, np.random.default_rng(6), 40)  # full: the next add overwrites slot 0
     config = small_config()
-    lone, shared = TD3(config, seed=12), TD3(config, seed=12)
+    lone, shared = FastTD3(config, seed=12), FastTD3(config, seed=12)
     lone_rng, shared_rng = np.random.default_rng(9), np.random.default_rng(9)
     slots = small.draw(config.batch_size, np.random.default_rng(9))
     assert 0 in split_minibatch(slots, 2, 0.6)[0]  # the overwritten slot is in this process's own share
@@ -126,7 +126,7 @@ def test_the_mirrors_follow_every_add_and_a_stray_one_is_detected() -> None:
     small = ReplayBuffer(40)
     fill(small, np.random.default_rng(1), 25)  # reaches the mirror as a file
     config = small_config()
-    lone, shared = TD3(config, seed=13), TD3(config, seed=13)
+    lone, shared = FastTD3(config, seed=13), FastTD3(config, seed=13)
     lone_rng, shared_rng = np.random.default_rng(2), np.random.default_rng(2)
     with ParallelLearners(shared, small, learners=2, lead_share=0.4) as learners:
         for round_ in range(3):
@@ -144,7 +144,7 @@ def test_the_mirrors_follow_every_add_and_a_stray_one_is_detected() -> None:
 
 
 def test_a_learner_out_of_step_is_detected(buffer: ReplayBuffer) -> None:
-    agent = TD3(small_config(), seed=4)
+    agent = FastTD3(small_config(), seed=4)
     with ParallelLearners(agent, buffer, learners=2) as learners:
         learners.check_in_step()
         with torch.no_grad():
@@ -154,7 +154,7 @@ def test_a_learner_out_of_step_is_detected(buffer: ReplayBuffer) -> None:
 
 
 def test_a_learner_that_dies_is_reported_not_waited_for(buffer: ReplayBuffer) -> None:
-    with ParallelLearners(TD3(small_config(), seed=4), buffer, learners=2) as learners:
+    with ParallelLearners(FastTD3(small_config(), seed=4), buffer, learners=2) as learners:
         worker = learners._processes[0]
         worker.kill()
         worker.join(10)
@@ -164,4 +164,4 @@ def test_a_learner_that_dies_is_reported_not_waited_for(buffer: ReplayBuffer) ->
 
 def test_one_learner_is_not_a_parallel_setup() -> None:
     with pytest.raises(ValueError, match="at least 2"):
-        ParallelLearners(TD3(small_config()), ReplayBuffer(10), learners=1)
+        ParallelLearners(FastTD3(small_config()), ReplayBuffer(10), learners=1)

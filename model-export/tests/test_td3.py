@@ -1,9 +1,10 @@
-"""TD3 and the replay buffer on synthetic graphs: learning signal, target networks, policy delay, ω bookkeeping,
-persistence and memory."""
+"""TD3 and the replay buffer on synthetic graphs: the fast update equals the reference one; learning signal, target
+networks, policy delay, ω bookkeeping, persistence and memory, for both."""
 
 from __future__ import annotations
 
 import copy
+import math
 import tracemalloc
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from model_export.env import scalarise
 from model_export.graphs import EDGE_DTYPE, CompactGraph
 from model_export.replay import ReplayBuffer
 from model_export.td3 import TD3, TD3Config
+from model_export.td3_fast import FastTD3
 from tests.transitions import fill, grad_of, random_graph, small_config
 
 
@@ -29,6 +31,9 @@ def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
+AGENTS = pytest.mark.parametrize("agent_type", [TD3, FastTD3], ids=["reference", "fast"])
+"""For the tests of what the algorithm does: `td3.TD3` and the trainer's `td3_fast.FastTD3` alike."""
+
 
 @pytest.fixture
 def buffer() -> ReplayBuffer:
@@ -37,16 +42,18 @@ def buffer() -> ReplayBuffer:
     return buffer
 
 
-def test_critic_loss_falls_on_a_fixed_batch(buffer: ReplayBuffer) -> None:
-    agent = TD3(small_config(), seed=0)
+@AGENTS
+def test_critic_loss_falls_on_a_fixed_batch(buffer: ReplayBuffer, agent_type: type[TD3]) -> None:
+    agent = agent_type(small_config(), seed=0)
     batch = buffer.batch(np.arange(64))
     losses = [agent.update(batch).critic_loss for _ in range(40)]
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5]), losses  # halves in 40 steps at lr 3e-4
 
 
-def test_targets_follow_by_tau_and_only_on_delayed_updates(buffer: ReplayBuffer) -> None:
+@AGENTS
+def test_targets_follow_by_tau_and_only_on_delayed_updates(buffer: ReplayBuffer, agent_type: type[TD3]) -> None:
     tau = 0.005
-    agent = TD3(small_config(tau=tau, policy_delay=2), seed=1)
+    agent = agent_type(small_config(tau=tau, policy_delay=2), seed=1)
     batch = buffer.batch(np.arange(32))
     actor0, critic0 = parameters(agent.actor), parameters(agent.critic)
     actor_target0, critic_target0 = parameters(agent.actor_target), parameters(agent.critic_target)
@@ -69,8 +76,9 @@ def test_targets_follow_by_tau_and_only_on_delayed_updates(buffer: ReplayBuffer)
             torch.testing.assert_close(new.detach(), expected, rtol=0, atol=1e-6)  # f32 rounding of the lerp
 
 
-def test_policy_delay(buffer: ReplayBuffer) -> None:
-    agent = TD3(small_config(policy_delay=3), seed=2)
+@AGENTS
+def test_policy_delay(buffer: ReplayBuffer, agent_type: type[TD3]) -> None:
+    agent = agent_type(small_config(policy_delay=3), seed=2)
     batch = buffer.batch(np.arange(32))
     actor_changed = []
     for _ in range(9):
@@ -84,8 +92,8 @@ def test_policy_delay(buffer: ReplayBuffer) -> None:
 def test_flat_adam_and_clipping_are_torchs(buffer: ReplayBuffer) -> None:
     """The flat-buffer Adam step and norm clipping give the bits of torch.optim.Adam(fused=True) and
     clip_grad_norm_ on the module's own tensors (FlatParameters keeps the module's parameters as views)."""
-    agent = TD3(small_config(), seed=3)
-    twin = TD3(small_config(), seed=3)
+    agent = FastTD3(small_config(), seed=3)
+    twin = FastTD3(small_config(), seed=3)
     # The twin's critic trained by torch's own optimizer and clipping on separate tensors.
     reference = copy.deepcopy(twin.critic)
     optimizer = torch.optim.Adam(reference.parameters(), lr=agent.config.critic_lr, fused=True)
@@ -112,10 +120,19 @@ def test_flat_adam_and_clipping_are_torchs(buffer: ReplayBuffer) -> None:
         agent.config.critic_grad_norm, rel=1e-5)
 
 
-def test_update_gradients_are_autograds_through_the_modules(buffer: ReplayBuffer) -> None:
-    """`TD3.update` chains its gradients by hand around the C++ trunk passes; they (and the losses) must be
-    what autograd gives through the modules' own differentiable passes, for the critic step and the actor step
-    (taken after the critic's), with a terminal and an empty next state in the batch."""
+def flat_grad(module: torch.nn.Module) -> torch.Tensor:
+    """A module's gradients end to end, in `parameters()` order (the layout of the fast path's flat buffers)."""
+    return torch.cat([grad_of(p).reshape(-1) for p in module.parameters()])
+
+
+@pytest.mark.parametrize("clip", [math.inf, 0.5], ids=["unclipped", "clipped"])
+def test_the_fast_update_is_the_reference_update(buffer: ReplayBuffer, clip: float) -> None:
+    """`FastTD3.update` chains its gradients by hand around the C++ trunk passes, on flat buffers with FlatAdam;
+    `TD3.update` is the same algorithm through the modules, autograd and torch.optim. Built from one seed and
+    fed the same batch (with a terminal and an empty next state) and noise, they act alike and give the same
+    TD targets, losses, Q means, gradients (the critic's, and the actor's after the critic's step) and
+    parameters after every update, critic-only and delayed: unclipped, where a wrong scale shows in the
+    gradients, and with the critic's gradient clipped."""
     rng = np.random.default_rng(11)
     omega = float(np.float32(0.3))
     empty = CompactGraph(np.zeros((0, contract.NODE_FEATURES), np.float32), np.zeros(0, EDGE_DTYPE), omega)
@@ -124,40 +141,44 @@ def test_update_gradients_are_autograds_through_the_modules(buffer: ReplayBuffer
     buffer.add(random_graph(rng, omega, nodes=2), np.full(2, -1.0, np.float32), np.array([0.1, -0.4, -10.0]), omega,
                random_graph(rng, omega), True)
     batch = buffer.batch(np.arange(len(buffer) - 20, len(buffer)))
-    agent = TD3(small_config(policy_delay=1), seed=4)
-    cfg, size = agent.config, batch.states.num_graphs
+    config = small_config(policy_delay=2, critic_grad_norm=clip)
+    reference, fast = TD3(config, seed=4), FastTD3(config, seed=4)
+    modules = ("actor", "critic", "actor_target", "critic_target")
+    for name in modules:
+        assert same(parameters(getattr(fast, name)), parameters(getattr(reference, name))), name
+    state = random_graph(rng, omega, nodes=6)
+    np.testing.assert_allclose(fast.act(state), reference.act(state), rtol=0, atol=1e-6)
+    # The smoothing noise each draws from its own generator, seeded alike.
+    torch.testing.assert_close(fast.td_target(batch), reference.td_target(batch), rtol=1e-5, atol=1e-6)
     noise = torch.randn(batch.next_states.num_nodes, generator=torch.Generator().manual_seed(2)) * 2.0
-    checked: list[str] = []
+    assert float(noise.abs().max()) > config.noise_clip  # the clip is exercised
 
-    def expected_critic() -> torch.Tensor:
-        with torch.no_grad():
-            next_actions = (agent.actor_target.forward_packed(batch.next_states)
-                            + noise.clamp(-cfg.noise_clip, cfg.noise_clip)).clamp(agent.a_min, agent.a_max)
-            next_q = torch.min(*agent.critic_target(batch.next_states, next_actions))
-            sizes = torch.bincount(batch.next_states.graph_index, minlength=size)
-            target = batch.rewards + cfg.gamma * (1.0 - batch.terminals) * (sizes > 0).float() * next_q
-        q1, q2 = agent.critic(batch.states, batch.actions)
-        loss = ((q1 - target).square().sum() + (q2 - target).square().sum()) / size
-        grads = torch.autograd.grad(loss, list(agent.critic.parameters()))
-        return torch.cat([*(g.reshape(-1) for g in grads), loss.detach().reshape(1)])
-
-    def expected_actor() -> torch.Tensor:
-        loss = -agent.critic.q1(batch.states, agent.actor.forward_packed(batch.states)).sum() / size
-        grads = torch.autograd.grad(loss, list(agent.actor.parameters()))
-        return torch.cat([*(g.reshape(-1) for g in grads), loss.detach().reshape(1)])
-
-    def compare(buffer_: torch.Tensor) -> None:
-        # Called where a learner would sum over learners: before the step, so the modules are as the update saw.
-        is_critic = buffer_.data_ptr() == agent.critic_gradients.buffer.data_ptr()
-        with torch.enable_grad():  # the update calls `reduce` without grad mode: it needs none
-            expected = expected_critic() if is_critic else expected_actor()
-        assert float(expected[:-1].abs().max()) > 1e-3  # a gradient to compare, not zeros
-        torch.testing.assert_close(buffer_, expected, rtol=1e-4, atol=1e-6)
-        checked.append("critic" if is_critic else "actor")
-
-    for _ in range(3):
-        agent.update(batch, noise=noise, reduce=compare)
-    assert checked == ["critic", "actor"] * 3
+    for update in range(4):
+        before = parameters(fast.actor) + parameters(fast.critic)
+        got, expected = fast.update(batch, noise=noise), reference.update(batch, noise=noise)
+        assert (got.actor_loss is None) == (expected.actor_loss is None) == (update % 2 == 0)
+        for value, want in ((got.critic_loss, expected.critic_loss), (got.q_mean, expected.q_mean),
+                            (got.target_mean, expected.target_mean),
+                            (got.actor_loss or 0.0, expected.actor_loss or 0.0)):
+            assert value == pytest.approx(want, rel=1e-5, abs=1e-7)
+        # The gradients the optimizers stepped with (the critic's after clipping): the fast path's flat buffers,
+        # the reference's `.grad`s (its actor step holds the critic fixed, so the critic's are the critic loss's).
+        critic_gradient = flat_grad(reference.critic)
+        norm = float(torch.linalg.vector_norm(critic_gradient))
+        assert norm == pytest.approx(clip, rel=1e-5) if math.isfinite(clip) else norm > 1e-2
+        torch.testing.assert_close(fast.critic_gradients.gradient, critic_gradient, rtol=1e-4, atol=1e-6)
+        if expected.actor_loss is not None:
+            actor_gradient = flat_grad(reference.actor)
+            assert float(actor_gradient.abs().max()) > 1e-3  # a gradient to compare, not zeros
+            torch.testing.assert_close(fast.actor_gradients.gradient, actor_gradient, rtol=1e-4, atol=1e-6)
+        step = max(float((b - a).abs().max()) for a, b in zip(before, parameters(fast.actor) + parameters(fast.critic)))
+        assert step > 1e-4  # Adam moves a parameter by up to lr = 3e-4 per step
+        # Within a thirtieth of a step: Adam turns the rounding of a gradient near its ε (1e-8) into up to ~1e-5.
+        for name in modules:
+            for ours, theirs in zip(getattr(fast, name).parameters(), getattr(reference, name).parameters(),
+                                    strict=True):
+                torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-5, msg=f"{name} after update {update}")
+    assert fast.critic_updates == reference.critic_updates == 4
 
 
 def test_rewards_are_scalarised_with_the_stored_omega() -> None:
@@ -196,7 +217,8 @@ def test_add_rejects_an_omega_other_than_the_graphs() -> None:
     assert len(buffer) == 0
 
 
-def test_target_bootstraps_only_from_nonterminal_nonempty_next_states() -> None:
+@AGENTS
+def test_target_bootstraps_only_from_nonterminal_nonempty_next_states(agent_type: type[TD3]) -> None:
     rng = np.random.default_rng(6)
     buffer = ReplayBuffer(capacity=10)
     empty = CompactGraph(np.zeros((0, 4), np.float32), np.zeros(0, EDGE_DTYPE), 0.5)
@@ -206,7 +228,7 @@ def test_target_bootstraps_only_from_nonterminal_nonempty_next_states() -> None:
     for next_state, terminal in cases:
         state = random_graph(rng, 0.5, nodes=3)
         buffer.add(state, np.ones(3, np.float32), np.array([0.5, -0.2, 0.0]), 0.5, next_state, terminal)
-    agent = TD3(small_config(), seed=7)
+    agent = agent_type(small_config(), seed=7)
     batch = buffer.batch([0, 1, 2])
     target = agent.td_target(batch)
     assert float(target[0]) != pytest.approx(float(batch.rewards[0]), abs=1e-6)
@@ -303,9 +325,10 @@ def test_replay_memory_fits_300k_paper_transitions() -> None:
     assert 300_000 * (per_transition + 400) < 1.1e9  # + object overhead of a graph and its two arrays
 
 
-def test_exploration_stays_in_bounds_and_is_centred_on_the_policy() -> None:
+@AGENTS
+def test_exploration_stays_in_bounds_and_is_centred_on_the_policy(agent_type: type[TD3]) -> None:
     rng = np.random.default_rng(12)
-    agent = TD3(small_config(), seed=3)
+    agent = agent_type(small_config(), seed=3)
     state = random_graph(rng, 0.6, nodes=6)
     greedy = agent.act(state)
     noisy = np.stack([agent.act(state, rng) for _ in range(400)])
@@ -316,24 +339,26 @@ def test_exploration_stays_in_bounds_and_is_centred_on_the_policy() -> None:
     assert noisy.std(0)[unclipped] == pytest.approx(0.5, rel=0.15)
 
 
-def test_state_dict_round_trip_gives_identical_updates(buffer: ReplayBuffer) -> None:
-    a = TD3(small_config(), seed=4)
+@AGENTS
+def test_state_dict_round_trip_gives_identical_updates(buffer: ReplayBuffer, agent_type: type[TD3]) -> None:
+    a = agent_type(small_config(), seed=4)
     batch = buffer.batch(np.arange(32))
     for _ in range(3):
         a.update(batch)
-    b = TD3(small_config(), seed=99)
+    b = agent_type(small_config(), seed=99)
     b.load_state_dict(a.state_dict())
-    # Loading copied into the flat buffers (td3.FlatParameters): the modules still read them.
-    assert torch.equal(b.critic_parameters.buffer, a.critic_parameters.buffer)
-    assert b.critic_optimizer.steps.item() == a.critic_optimizer.steps.item() == 3
+    if isinstance(a, FastTD3) and isinstance(b, FastTD3):
+        # Loading copied into the flat buffers (td3_fast.FlatParameters): the modules still read them.
+        assert torch.equal(b.critic_parameters.buffer, a.critic_parameters.buffer)
+        assert b.critic_optimizer.steps.item() == a.critic_optimizer.steps.item() == 3
     for _ in range(3):
         assert a.update(batch) == b.update(batch)
-    assert same(parameters(b.actor_target), parameters(a.actor_target))
-    state = a.state_dict()
-    state["critic_optimizer"]["exp_avg"] = state["critic_optimizer"]["exp_avg"][:-1]
-    with pytest.raises(ValueError, match="optimizer state exp_avg: expected shape"):
-        b.load_state_dict(state)
-    assert same(parameters(a.actor), parameters(b.actor))
-    assert same(parameters(a.critic_target), parameters(b.critic_target))
+    for module in ("actor", "critic", "actor_target", "critic_target"):
+        assert same(parameters(getattr(b, module)), parameters(getattr(a, module))), module
+    if isinstance(a, FastTD3):
+        state = a.state_dict()
+        state["critic_optimizer"]["exp_avg"] = state["critic_optimizer"]["exp_avg"][:-1]
+        with pytest.raises(ValueError, match="optimizer state exp_avg: expected shape"):
+            b.load_state_dict(state)
     with pytest.raises(ValueError, match="checkpoint was made with"):
-        TD3(TD3Config(batch_size=64), seed=0).load_state_dict(a.state_dict())
+        agent_type(TD3Config(batch_size=64), seed=0).load_state_dict(a.state_dict())
