@@ -24,8 +24,9 @@ echo "== cargo doc (no deps, all features, -D warnings: broken or private intra-
 RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --workspace --all-features
 echo "== cargo test --workspace"
 cargo test --workspace
-echo "== sim-harness with libsumo (SUMO in-process): the same traffic as over TraCI"
-cargo test -p sim-harness --features libsumo --lib --test libsumo -- libsumo both_couplings one_simulation
+echo "== libsumo (SUMO in-process): sumo-traci's backend, and the harness's same traffic as over TraCI"
+cargo test -p sumo-traci --features libsumo
+cargo test -p sim-harness --features libsumo --test libsumo -- libsumo both_couplings
 echo "== pytest model-export"
 .venv/bin/python -m pytest model-export -q
 echo "== ARM: thumbv7em-none-eabihf image and aarch64 tests under qemu"

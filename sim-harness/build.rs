@@ -1,10 +1,10 @@
-//! Fingerprints the code that decides what a closed-loop run measures (this crate's and the runtime's sources
-//! and the scenario files), so that `eval` reuses a finished job only when it was run by the same code: a job
+//! Fingerprints the code that decides what a closed-loop run measures (this crate's, the TraCI client's and the
+//! runtime's sources and the scenario files), so that `eval` reuses a finished job only when it was run by the same code: a job
 //! file written before a shield change must be rerun, not silently pooled with new results.
 
 use std::path::{Path, PathBuf};
 
-const INPUTS: [&str; 3] = ["src", "scenarios", "../rsu-runtime/src"];
+const INPUTS: [&str; 4] = ["src", "scenarios", "../sumo-traci/src", "../rsu-runtime/src"];
 
 fn files(dir: &Path, out: &mut Vec<PathBuf>) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };
@@ -43,52 +43,15 @@ fn main() {
     libsumo::build();
 }
 
-/// Feature `libsumo`: the C++ shim (`csrc/libsumo_shim.cpp`) compiled against the eclipse-sumo wheel's headers
-/// and linked to its `libsumocpp.so`, with that library's folder as the binaries' run path.
+/// Feature `libsumo`: sumo-traci compiles and links the libsumo shim; this crate's binaries get the run path
+/// of the wheel's `libsumocpp.so` (a link argument reaches only the targets of the package that prints it), so
+/// they find it where it was at build time.
 #[cfg(feature = "libsumo")]
 mod libsumo {
-    use std::path::{Path, PathBuf};
-
-    /// `$SUMO_HOME` if it has the headers, else the project venv's wheel (what `scripts/setup.sh` installs).
-    fn sumo_home() -> Result<PathBuf, String> {
-        println!("cargo:rerun-if-env-changed=SUMO_HOME");
-        let has_headers = |home: &Path| home.join("include/libsumo/libsumo.h").is_file();
-        if let Some(home) = std::env::var_os("SUMO_HOME").map(PathBuf::from)
-            && has_headers(&home)
-        {
-            return Ok(home);
-        }
-        let lib = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/lib");
-        let wheels = std::fs::read_dir(&lib).into_iter().flatten().flatten();
-        let found = wheels.map(|python| python.path().join("site-packages/sumo")).find(|home| has_headers(home));
-        found.ok_or_else(|| {
-            format!(
-                "feature `libsumo`: no SUMO with libsumo headers: neither $SUMO_HOME nor {}/python*/site-packages/sumo \
-                 has include/libsumo/libsumo.h (run scripts/setup.sh, or set SUMO_HOME to an eclipse-sumo install)",
-                lib.display()
-            )
-        })
-    }
-
     pub fn build() {
-        let home = match sumo_home() {
-            Ok(home) => home,
-            Err(e) => panic!("{e}"),
-        };
-        let home = home.canonicalize().unwrap_or(home);
-        println!("cargo:rerun-if-changed=csrc/libsumo_shim.cpp");
-        cc::Build::new()
-            .cpp(true)
-            .std("c++17")
-            .file("csrc/libsumo_shim.cpp")
-            .include(home.join("include"))
-            .warnings(true)
-            .compile("rsu_libsumo_shim");
-        let lib = home.join("lib64");
-        println!("cargo:rustc-link-search=native={}", lib.display());
-        println!("cargo:rustc-link-lib=dylib=sumocpp");
-        // The wheel's library is found at run time where it was at build time (no LD_LIBRARY_PATH needed).
-        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib.display());
+        let lib = std::env::var("DEP_SUMO_TRACI_LIBSUMO_SHIM_LIB64")
+            .expect("sumo-traci's build script names libsumocpp.so's folder (feature `libsumo`)");
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{lib}");
     }
 }
 

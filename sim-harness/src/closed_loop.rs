@@ -32,8 +32,8 @@ use serde::{Deserialize, Serialize};
 use crate::metrics::{Reward, Trip, VehicleStep, fairness_gap};
 use crate::scenario::{self, PlannedVehicle, ScenarioFiles, ScenarioSpec};
 use crate::sumo_map::{self, SumoMap};
-use crate::traci::ids::vehicle;
-use crate::traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, SPEED_MODE_DEFAULT, StepBatch, StepResult, Sumo};
+use sumo_traci::ids::vehicle;
+use sumo_traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, SPEED_MODE_DEFAULT, StepBatch, StepResult, Sumo};
 
 /// The vehicle variables the loop reads, subscribed for every vehicle near the junction in every step.
 ///
@@ -76,6 +76,11 @@ pub struct LoopConfig {
     /// does alone (`run --liveness off`).
     pub liveness: bool,
 }
+
+/// Why [`Coupling::Libsumo`] fails while another libsumo simulation is open in this process.
+#[cfg(feature = "libsumo")]
+const LIBSUMO_BUSY: &str = "libsumo runs one simulation per process and one is open; use the TraCI coupling \
+                            (`--sumo traci`) for simulations side by side";
 
 /// Why [`Coupling::Libsumo`] fails in a build without the `libsumo` feature.
 pub const LIBSUMO_NOT_BUILT: &str = "this sim-harness was built without libsumo: rebuild it with \
@@ -712,7 +717,7 @@ enum Link {
     /// Commands run at once (as TraCI runs a message's commands before its step); the first failure is
     /// reported by the step, as TraCI reports a rejected command with the step's answer.
     #[cfg(feature = "libsumo")]
-    Libsumo { sumo: crate::libsumo::Libsumo, failed: Option<String> },
+    Libsumo { sumo: sumo_traci::libsumo::Libsumo, failed: Option<sumo_traci::TraciError> },
 }
 
 impl Link {
@@ -731,7 +736,7 @@ impl Link {
                 }
                 let mut sumo = Sumo::launch(&launch).map_err(|e| format!("starting SUMO: {e}"))?;
                 sumo.subscribe_junction_context(sumo_map::CENTRE, 1000.0, REPORTED_VARS).map_err(|e| e.to_string())?;
-                use crate::traci::ids::simulation as sim;
+                use sumo_traci::ids::simulation as sim;
                 sumo.subscribe_simulation(&[
                     sim::DEPARTED_IDS,
                     sim::ARRIVED_IDS,
@@ -748,8 +753,10 @@ impl Link {
             Coupling::Libsumo => {
                 // The configuration already turns the step log off (scenario::write).
                 let options = ["-c".as_ref(), prepared.files.config.as_os_str(), "--log".as_ref(), log.as_os_str()];
-                let sumo = crate::libsumo::Libsumo::start::<&std::ffi::OsStr>(&options)
-                    .map_err(|e| format!("starting SUMO (libsumo): {e}"))?;
+                let sumo = sumo_traci::libsumo::Libsumo::start::<&std::ffi::OsStr>(&options).map_err(|e| match e {
+                    sumo_traci::TraciError::LibsumoBusy => format!("starting SUMO (libsumo): {LIBSUMO_BUSY}"),
+                    e => format!("starting SUMO (libsumo): {e}"),
+                })?;
                 Ok(Link::Libsumo { sumo, failed: None })
             }
             #[cfg(not(feature = "libsumo"))]
@@ -807,7 +814,7 @@ impl Link {
         match self {
             Link::Traci { sumo, .. } => (*sumo).close().map(|_| ()).map_err(|e| format!("closing SUMO: {e}")),
             #[cfg(feature = "libsumo")]
-            Link::Libsumo { sumo, .. } => sumo.close(),
+            Link::Libsumo { sumo, .. } => sumo.close().map_err(|e| e.to_string()),
         }
     }
 }

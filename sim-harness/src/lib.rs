@@ -5,8 +5,6 @@ pub mod baselines;
 pub mod check;
 pub mod closed_loop;
 pub mod eval;
-#[cfg(feature = "libsumo")]
-pub mod libsumo;
 pub mod metrics;
 pub mod model_file;
 pub mod pareto;
@@ -16,6 +14,5 @@ pub mod scenes;
 pub mod serve;
 pub mod sumo_map;
 pub mod table;
-pub mod traci;
 pub mod training;
 pub mod xml;

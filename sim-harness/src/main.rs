@@ -855,7 +855,7 @@ fn serve_output(coupling: Coupling) -> Result<Box<dyn std::io::Write>, String> {
     match coupling {
         Coupling::Traci => Ok(Box::new(std::io::stdout().lock())),
         #[cfg(feature = "libsumo")]
-        Coupling::Libsumo => sim_harness::libsumo::divert_stdout()
+        Coupling::Libsumo => sumo_traci::libsumo::divert_stdout()
             .map(|file| Box::new(file) as Box<dyn std::io::Write>)
             .map_err(|e| format!("serve: diverting stdout away from the protocol: {e}")),
         #[cfg(not(feature = "libsumo"))]

@@ -895,9 +895,9 @@ fn config_xml(spec: &ScenarioSpec, net: &str, routes: &str, sumo_seed: u32, prov
 }
 
 /// A command that runs `sumo` without TraCI (baselines, checks), found as the closed loop finds it
-/// ([`crate::traci::locate_sumo`]), with `SUMO_HOME` set when the environment lacks it.
+/// ([`sumo_traci::locate_sumo`]), with `SUMO_HOME` set when the environment lacks it.
 pub fn sumo_command() -> Result<std::process::Command, String> {
-    let binary = crate::traci::locate_sumo(false).map_err(|e| e.to_string())?;
+    let binary = sumo_traci::locate_sumo(false).map_err(|e| e.to_string())?;
     let mut command = std::process::Command::new(&binary.program);
     if std::env::var_os("SUMO_HOME").is_none()
         && let Some(home) = &binary.home

@@ -26,7 +26,7 @@ pub const CENTRE: &str = "C";
 /// The SUMO release the scenarios and committed networks are built with.
 pub const SUMO_VERSION: &str = "1.28.0";
 /// How to install [`SUMO_VERSION`] into the project's virtual environment.
-pub const INSTALL_HINT: &str = "install SUMO with `.venv/bin/pip install eclipse-sumo==1.28.0` or set SUMO_HOME";
+pub use sumo_traci::INSTALL_HINT;
 
 /// `netconvert` options besides the inputs and the output. Defaults that shape the geometry are pinned so that
 /// a change of SUMO's defaults shows up as a changed network rather than silently.
@@ -185,35 +185,9 @@ fn netconvert_name() -> String {
     format!("netconvert{}", std::env::consts::EXE_SUFFIX)
 }
 
-/// Where SUMO's tools are looked for, in order: `$SUMO_HOME/bin`, then virtual environments
-/// (`$VIRTUAL_ENV`, `.venv` in the current directory or one above it, this workspace's `.venv`), then `PATH`.
-/// Shared by the `netconvert` and `sumo` lookups.
-#[derive(Clone, Debug, Default)]
-pub struct ToolSearch {
-    /// `$SUMO_HOME`.
-    pub sumo_home: Option<PathBuf>,
-    /// Virtual environments, most specific first.
-    pub venvs: Vec<PathBuf>,
-    /// `$PATH`.
-    pub path_var: Option<std::ffi::OsString>,
-}
-
-impl ToolSearch {
-    /// The search of this process's environment.
-    pub fn from_env() -> Self {
-        let mut venvs: Vec<PathBuf> = Vec::new();
-        if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
-            venvs.push(PathBuf::from(v));
-        }
-        if let Ok(cwd) = std::env::current_dir() {
-            venvs.extend(cwd.ancestors().map(|d| d.join(".venv")));
-        }
-        if let Some(workspace) = Path::new(env!("CARGO_MANIFEST_DIR")).parent() {
-            venvs.push(workspace.join(".venv"));
-        }
-        Self { sumo_home: std::env::var_os("SUMO_HOME").map(PathBuf::from), venvs, path_var: std::env::var_os("PATH") }
-    }
-}
+/// Where SUMO's tools are looked for (`$SUMO_HOME/bin`, virtual environments, `PATH`): the `sumo` lookup's
+/// order, shared by the `netconvert` one.
+pub use sumo_traci::ToolSearch;
 
 /// Finds `netconvert` (see [`ToolSearch`] for where).
 pub fn locate_netconvert() -> Result<PathBuf, SumoMapError> {

@@ -1,5 +1,6 @@
 //! The libsumo coupling (feature `libsumo`) against the TraCI one: the same SUMO, the same files, so the same
-//! traffic, step for step and trip for trip; and its failures come back as errors.
+//! traffic, step for step and trip for trip. (libsumo's own checks, its errors and the stdout diversion, are
+//! sumo-traci's `tests/libsumo.rs`.)
 #![cfg(feature = "libsumo")]
 
 use std::path::PathBuf;
@@ -9,7 +10,6 @@ use rsu_runtime::graph::N_MAX;
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
 use sim_harness::closed_loop::{Coupling, LoopConfig, RunResult, run};
 use sim_harness::eval::{EvalConfig, EvalScenario, run_eval};
-use sim_harness::libsumo::{Libsumo, divert_stdout};
 use sim_harness::scenario::ScenarioSpec;
 use sim_harness::serve::{Request, Response, ScenarioName, VERSION};
 
@@ -96,32 +96,6 @@ fn both_couplings_give_the_same_traffic() {
 }
 
 #[test]
-fn one_simulation_per_process_and_errors_not_panics() {
-    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // A configuration SUMO cannot load is an error naming the start.
-    let missing = std::env::temp_dir().join("rsu-libsumo-no-such-config.sumocfg");
-    let error = Libsumo::start(&["-c".as_ref(), missing.as_os_str()]).unwrap_err();
-    assert!(error.contains("starting SUMO"), "{error}");
-
-    // A second simulation while one is open is refused, and allowed again once it is closed.
-    let config = config("twice", true, 10.0, Coupling::Libsumo);
-    let files = sim_harness::scenario::write(&config.spec, config.seed, &config.work_dir).expect("scenario files");
-    let options = ["-c".as_ref(), files.config.as_os_str(), "--no-step-log".as_ref(), "true".as_ref()];
-    let mut first = Libsumo::start::<&std::ffi::OsStr>(&options).expect("libsumo starts");
-    let refused = Libsumo::start::<&std::ffi::OsStr>(&options).unwrap_err();
-    assert!(refused.contains("one simulation per process"), "{refused}");
-    let step = first.step().expect("a step");
-    assert!((step.time - 0.1).abs() < 1e-9, "time after one step {}", step.time);
-    // An unknown vehicle is SUMO's error, returned.
-    let unknown = first.set_speed("no-such-vehicle", 3.0).unwrap_err();
-    assert!(unknown.contains("setSpeed") && unknown.contains("no-such-vehicle"), "{unknown}");
-    first.close().expect("closes");
-    let second = Libsumo::start::<&std::ffi::OsStr>(&options).expect("starts again after the close");
-    second.close().expect("closes");
-    let _ = std::fs::remove_dir_all(&config.work_dir);
-}
-
-#[test]
 fn eval_on_libsumo_reports_what_eval_on_traci_does() {
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let config = |name: &str, coupling: Coupling| EvalConfig {
@@ -193,38 +167,4 @@ fn libsumo_serve_gives_the_traci_servers_episode() {
     for (i, (t, l)) in traci.iter().zip(&libsumo).enumerate() {
         assert_eq!(t, l, "response {i}");
     }
-}
-
-/// The child half of `libsumo_diverted_stdout_keeps_stray_output_out_of_the_protocol`, run by it in a process of
-/// its own (diverting changes the whole process's descriptor 1); without its variable it returns at once.
-#[test]
-fn libsumo_stdout_diversion_child() {
-    if std::env::var_os(DIVERSION_CHILD).is_none() {
-        return;
-    }
-    let mut protocol = divert_stdout().expect("stdout diverted");
-    // What SUMO could print in the serving process: through Rust's stdout and straight to descriptor 1.
-    println!("stray text on stdout");
-    std::io::Write::write_all(&mut std::fs::File::options().write(true).open("/dev/stdout").unwrap(), b"more stray")
-        .unwrap();
-    std::io::Write::write_all(&mut protocol, b"<frame>").unwrap();
-}
-
-const DIVERSION_CHILD: &str = "RSU_TEST_DIVERSION_CHILD";
-
-/// `divert_stdout` (what `serve --sumo libsumo` calls before its first frame): afterwards the frames reach the
-/// original stdout and nothing else does; what the process prints on stdout lands in stderr.
-#[test]
-fn libsumo_diverted_stdout_keeps_stray_output_out_of_the_protocol() {
-    let output = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "libsumo_stdout_diversion_child", "--nocapture", "--test-threads=1"])
-        .env(DIVERSION_CHILD, "1")
-        .output()
-        .expect("the test binary runs");
-    let (stdout, stderr) = (String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
-    assert!(output.status.success(), "child failed: {stdout}\n{stderr}");
-    // The test runner's own lines before the test ran are on stdout too; the stray text must not be.
-    assert!(stdout.contains("<frame>"), "stdout: {stdout}");
-    assert!(!stdout.contains("stray"), "stdout: {stdout}");
-    assert!(stderr.contains("stray text on stdout") && stderr.contains("more stray"), "stderr: {stderr}");
 }

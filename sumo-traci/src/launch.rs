@@ -9,9 +9,9 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use super::error::{Result, TraciError};
+use crate::error::{Result, TraciError};
 
-/// Options that [`super::Sumo::launch`] adds itself; `--remote-port` must not be given by the caller, the
+/// Options that [`crate::Sumo::launch`] adds itself; `--remote-port` must not be given by the caller, the
 /// others are added only when the caller did not give them (SUMO rejects an option given twice).
 pub const MANAGED_OPTIONS: [&str; 3] = ["--remote-port", "--num-clients", "--no-step-log"];
 
@@ -173,14 +173,48 @@ pub fn sumo_name(gui: bool) -> String {
     format!("{}{}", if gui { "sumo-gui" } else { "sumo" }, std::env::consts::EXE_SUFFIX)
 }
 
-/// Finds `sumo` (or `sumo-gui`) the way [`crate::sumo_map::locate_netconvert`] finds `netconvert`:
-/// `$SUMO_HOME/bin`, then virtual environments (`$VIRTUAL_ENV`, `.venv` in the current directory or above,
-/// this workspace's `.venv`), then `PATH`. In a virtual environment the real binary inside the
+/// How to install the SUMO release this crate speaks to (API version [`crate::API_VERSION`]) into a project's
+/// virtual environment; [`TraciError::NotFound`] ends with it.
+pub const INSTALL_HINT: &str = "install SUMO with `.venv/bin/pip install eclipse-sumo==1.28.0` or set SUMO_HOME";
+
+/// Where SUMO's tools are looked for, in order: `$SUMO_HOME/bin`, then virtual environments
+/// (`$VIRTUAL_ENV`, `.venv` in the current directory or one above it, the `.venv` beside this crate's
+/// directory: the workspace's, when the crate is built inside one), then `PATH`. [`locate_sumo`] searches
+/// these for `sumo`; the same order serves other SUMO tools (`netconvert`, …).
+#[derive(Clone, Debug, Default)]
+pub struct ToolSearch {
+    /// `$SUMO_HOME`.
+    pub sumo_home: Option<PathBuf>,
+    /// Virtual environments, most specific first.
+    pub venvs: Vec<PathBuf>,
+    /// `$PATH`.
+    pub path_var: Option<std::ffi::OsString>,
+}
+
+impl ToolSearch {
+    /// The search of this process's environment.
+    pub fn from_env() -> Self {
+        let mut venvs: Vec<PathBuf> = Vec::new();
+        if let Some(v) = std::env::var_os("VIRTUAL_ENV") {
+            venvs.push(PathBuf::from(v));
+        }
+        if let Ok(cwd) = std::env::current_dir() {
+            venvs.extend(cwd.ancestors().map(|d| d.join(".venv")));
+        }
+        if let Some(workspace) = Path::new(env!("CARGO_MANIFEST_DIR")).parent() {
+            venvs.push(workspace.join(".venv"));
+        }
+        Self { sumo_home: std::env::var_os("SUMO_HOME").map(PathBuf::from), venvs, path_var: std::env::var_os("PATH") }
+    }
+}
+
+/// Finds `sumo` (or `sumo-gui`) where [`ToolSearch`] looks: `$SUMO_HOME/bin`, then virtual environments
+/// (`$VIRTUAL_ENV`, `.venv` in the current directory or above, the workspace's `.venv`), then `PATH`. In a virtual environment the real binary inside the
 /// `eclipse-sumo` package (`lib/python*/site-packages/sumo/bin`) is preferred to the `bin/sumo` Python
 /// wrapper, which runs SUMO as a grandchild that killing the wrapper would orphan; a wrapper found on
 /// `PATH` is followed to its package the same way.
 pub fn locate_sumo(gui: bool) -> Result<SumoBinary> {
-    let search = crate::sumo_map::ToolSearch::from_env();
+    let search = ToolSearch::from_env();
     locate_sumo_in(gui, search.sumo_home.as_deref(), &search.venvs, search.path_var.as_deref())
 }
 
@@ -259,9 +293,9 @@ pub(crate) fn home_of(program: &Path) -> Option<PathBuf> {
     home.join("data").join("xsd").is_dir().then(|| home.to_path_buf())
 }
 
-/// On Linux, has the kernel kill SUMO (SIGKILL) when the thread that started it ends, so that a harness that
+/// On Linux, has the kernel kill SUMO (SIGKILL) when the thread that started it ends, so that a client that
 /// is itself killed leaves no SUMO behind: one waiting for its client in `accept()` would wait for ever.
-/// (A SUMO is started, driven and closed on one thread: `closed_loop` and every `eval` job run that way.)
+/// (A SUMO is meant to be started, driven and closed on one thread.)
 #[cfg(target_os = "linux")]
 fn end_with_parent(command: &mut Command) {
     use std::os::unix::process::CommandExt;
@@ -514,7 +548,7 @@ mod tests {
 
     #[test]
     fn a_pip_wrapper_is_followed_to_the_packaged_binary() {
-        let root = std::env::temp_dir().join(format!("sim-harness-traci-locate-{}", std::process::id()));
+        let root = std::env::temp_dir().join(format!("sumo-traci-locate-{}", std::process::id()));
         let venv = root.join("venv");
         let package = venv.join("lib/python3.11/site-packages/sumo");
         std::fs::create_dir_all(venv.join("bin")).unwrap();

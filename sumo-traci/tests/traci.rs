@@ -1,19 +1,16 @@
 //! The TraCI client against a real SUMO 1.28 (`eclipse-sumo==1.28.0` in `.venv`, or `SUMO_HOME`, or `PATH`).
 //! Without SUMO these tests fail and say where they looked.
 //!
-//! Networks: the committed paper junction (`scenarios/paper/paper.net.xml`, priority junction `C`, 100 m
-//! approaches, 50 m exits, 13.89 m/s) and a straight 200 m road built here with netconvert.
+//! Networks (`tests/fixtures/`): a four-arm priority junction (`junction.net.xml`, junction `C`, 100 m
+//! approaches, 50 m exits, 13.89 m/s) and a straight 200 m road (`road.net.xml`).
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
-use sim_harness::sumo_map;
-use sim_harness::traci::ids::{simulation, vehicle};
-use sim_harness::traci::{
-    LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, StepBatch, StepResult, Sumo, TraciError, VEHICLE_VARS,
-};
+use sumo_traci::ids::{simulation, vehicle};
+use sumo_traci::{LaunchConfig, SPEED_MODE_ALL_CHECKS_OFF, StepBatch, StepResult, Sumo, TraciError, VEHICLE_VARS};
 
 /// A fresh temporary directory, removed on drop.
 struct Scratch(PathBuf);
@@ -22,7 +19,7 @@ impl Scratch {
     fn new(name: &str) -> Self {
         static COUNTER: AtomicU32 = AtomicU32::new(0);
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let dir = std::env::temp_dir().join(format!("sim-harness-traci-test-{}-{n}-{name}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("sumo-traci-test-{}-{n}-{name}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         Self(dir)
     }
@@ -40,15 +37,15 @@ impl Drop for Scratch {
     }
 }
 
-fn paper_net() -> PathBuf {
-    let net = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/paper/paper.net.xml");
+fn fixture(name: &str) -> PathBuf {
+    let net = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);
     assert!(net.is_file(), "{} is missing", net.display());
     net
 }
 
 const STEP: f64 = 0.1;
 
-/// The options of the closed loop (notes, sections 10 and 12.1).
+/// Ballistic steps and collisions checked inside the junction too, reported (`warn`) but not removed.
 fn config(net: &Path, routes: &Path) -> LaunchConfig {
     LaunchConfig::new().net_file(net).route_files(routes).step_length(STEP).seed(42).args([
         "--step-method.ballistic",
@@ -72,10 +69,10 @@ const TYPES: &str = r#"
         <param key="has.battery.device" value="true"/>
     </vType>"#;
 
-/// The paper junction with the given `<vehicle>` elements.
-fn paper(dir: &Scratch, vehicles: &str) -> LaunchConfig {
+/// The junction with the given `<vehicle>` elements.
+fn junction(dir: &Scratch, vehicles: &str) -> LaunchConfig {
     let routes = dir.write("test.rou.xml", &format!("<routes>{TYPES}\n{vehicles}\n</routes>\n"));
-    config(&paper_net(), &routes)
+    config(&fixture("junction.net.xml"), &routes)
 }
 
 const SIM_VARS: [u8; 4] =
@@ -88,7 +85,8 @@ fn step(sumo: &mut Sumo, batch: &mut StepBatch) -> StepResult {
 #[test]
 fn version_time_and_step_length() {
     let dir = Scratch::new("version");
-    let mut sumo = launch(&paper(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
+    let mut sumo =
+        launch(&junction(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
     assert_eq!(sumo.version(), (22, "SUMO 1.28.0"));
     assert_eq!(sumo.get_version().unwrap(), (22, "SUMO 1.28.0".to_string()));
     assert!(sumo.pid().is_some());
@@ -111,7 +109,7 @@ fn subscriptions_report_every_vehicle_until_it_arrives() {
         <vehicle id="e" type="ev" depart="1" departSpeed="max"><route edges="E2C C2W"/></vehicle>
         <vehicle id="n" type="car" depart="2.5" departSpeed="max"><route edges="N2C C2E"/></vehicle>
         <vehicle id="w" type="ev" depart="4" departSpeed="max"><route edges="W2C C2S"/></vehicle>"#;
-    let mut sumo = launch(&paper(&dir, vehicles));
+    let mut sumo = launch(&junction(&dir, vehicles));
     let now = sumo.subscribe_junction_context("C", 1000.0, VEHICLE_VARS).unwrap();
     assert!(now.is_empty(), "{now:?}");
     let sim = sumo.subscribe_simulation(&SIM_VARS).unwrap();
@@ -183,24 +181,15 @@ fn subscriptions_report_every_vehicle_until_it_arrives() {
     assert_eq!(sumo.min_expected_number().unwrap(), 0);
 }
 
-/// A straight single-lane road of 200 m from node A to node B, built with netconvert.
-fn straight_road(dir: &Scratch) -> PathBuf {
-    let nodes = dir.write(
-        "road.nod.xml",
-        r#"<nodes><node id="A" x="0" y="0" type="priority"/><node id="B" x="200" y="0" type="priority"/></nodes>"#,
-    );
-    let edges =
-        dir.write("road.edg.xml", r#"<edges><edge id="AB" from="A" to="B" numLanes="1" speed="13.89"/></edges>"#);
-    let net = dir.0.join("road.net.xml");
-    let netconvert = sumo_map::locate_netconvert().unwrap_or_else(|e| panic!("{e}"));
-    sumo_map::run_netconvert(&netconvert, &nodes, &edges, &net).unwrap_or_else(|e| panic!("{e}"));
-    net
+/// A straight single-lane road of 200 m from node A to node B.
+fn straight_road() -> PathBuf {
+    fixture("road.net.xml")
 }
 
 #[test]
 fn set_speed_under_speed_mode_32_is_obeyed_exactly() {
     let dir = Scratch::new("speed");
-    let net = straight_road(&dir);
+    let net = straight_road();
     let routes = dir.write(
         "road.rou.xml",
         &format!(r#"<routes>{TYPES}<vehicle id="v" type="car" depart="0" departSpeed="10"><route edges="AB"/></vehicle></routes>"#),
@@ -254,7 +243,7 @@ fn a_batched_step_is_one_round_trip() {
             format!(r#"<flow id="f{i}" type="car" begin="0" end="60" period="3" departSpeed="max"><route edges="{route}"/></flow>"#)
         })
         .collect();
-    let mut sumo = launch(&paper(&dir, &vehicles));
+    let mut sumo = launch(&junction(&dir, &vehicles));
     sumo.subscribe_junction_context("C", 1000.0, VEHICLE_VARS).unwrap();
     sumo.subscribe_simulation(&SIM_VARS).unwrap();
     let mut batch = StepBatch::new();
@@ -301,7 +290,7 @@ fn a_batched_step_is_one_round_trip() {
 #[test]
 fn round_trip_timing() {
     let dir = Scratch::new("timing");
-    let mut sumo = launch(&paper(&dir, ""));
+    let mut sumo = launch(&junction(&dir, ""));
     let n = 2000;
     let started = Instant::now();
     for _ in 0..n {
@@ -325,7 +314,7 @@ fn crossing_collision_is_reported() {
     let vehicles = r#"
         <vehicle id="s" type="car" depart="0" departSpeed="max"><route edges="S2C C2N"/></vehicle>
         <vehicle id="w" type="car" depart="0" departSpeed="max"><route edges="W2C C2E"/></vehicle>"#;
-    let mut sumo = launch(&paper(&dir, vehicles));
+    let mut sumo = launch(&junction(&dir, vehicles));
     sumo.subscribe_junction_context("C", 1000.0, &[vehicle::SPEED, vehicle::LANE_ID]).unwrap();
     sumo.subscribe_simulation(&SIM_VARS).unwrap();
     let mut batch = StepBatch::new();
@@ -370,7 +359,8 @@ fn crossing_collision_is_reported() {
 #[test]
 fn a_rejected_command_keeps_the_step() {
     let dir = Scratch::new("rejected");
-    let mut sumo = launch(&paper(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
+    let mut sumo =
+        launch(&junction(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
     sumo.subscribe_simulation(&SIM_VARS).unwrap();
     let mut batch = StepBatch::new();
     batch.set_speed("ghost", 3.0);
@@ -397,7 +387,8 @@ fn a_rejected_command_keeps_the_step() {
 #[test]
 fn killed_sumo_makes_the_next_step_fail_fast() {
     let dir = Scratch::new("killed");
-    let mut sumo = launch(&paper(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
+    let mut sumo =
+        launch(&junction(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
     sumo.set_io_timeout(Duration::from_secs(5)).unwrap();
     for _ in 0..5 {
         sumo.simulation_step().unwrap();
@@ -415,7 +406,8 @@ fn killed_sumo_makes_the_next_step_fail_fast() {
 #[test]
 fn a_hung_sumo_times_out() {
     let dir = Scratch::new("hung");
-    let mut sumo = launch(&paper(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
+    let mut sumo =
+        launch(&junction(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#));
     sumo.simulation_step().unwrap();
     let pid = sumo.pid().unwrap().to_string();
     let stopped = std::process::Command::new("kill").args(["-STOP", &pid]).status().unwrap();
@@ -443,15 +435,17 @@ fn bogus_configurations_give_sumos_message() {
     assert!(matches!(err, TraciError::Launch(_)), "{text}");
     assert!(text.contains("Could not access configuration"), "{text}");
 
-    let err = Sumo::launch(&LaunchConfig::new().net_file(paper_net()).args(["--no-such-option", "1"])).unwrap_err();
+    let err = Sumo::launch(&LaunchConfig::new().net_file(fixture("junction.net.xml")).args(["--no-such-option", "1"]))
+        .unwrap_err();
     assert!(err.to_string().contains("No option with the name 'no-such-option'"), "{err}");
 
     let broken =
         dir.write("broken.rou.xml", "<routes><vehicle id=\"x\" depart=\"0\"><route edges=\"NOPE\"/></vehicle>");
-    let err = Sumo::launch(&config(&paper_net(), &broken)).unwrap_err();
+    let err = Sumo::launch(&config(&fixture("junction.net.xml"), &broken)).unwrap_err();
     assert!(err.to_string().contains("Error"), "{err}");
 
-    let err = Sumo::launch(&LaunchConfig::new().net_file(paper_net()).args(["--remote-port", "1"])).unwrap_err();
+    let err = Sumo::launch(&LaunchConfig::new().net_file(fixture("junction.net.xml")).args(["--remote-port", "1"]))
+        .unwrap_err();
     assert!(err.to_string().contains("--remote-port"), "{err}");
 
     let err = Sumo::launch(&LaunchConfig::new().binary(dir.0.join("no-sumo-here"))).unwrap_err();
@@ -463,7 +457,7 @@ fn log_file_and_output_tail() {
     let dir = Scratch::new("log");
     let log = dir.0.join("sumo.log");
     let mut sumo = launch(
-        &paper(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#).log_file(&log),
+        &junction(&dir, r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#).log_file(&log),
     );
     let mut batch = StepBatch::new();
     batch.set_speed("ghost", 1.0);
@@ -484,7 +478,7 @@ fn a_taken_port_is_named_not_waited_on() {
     let port = taken.local_addr().unwrap().port();
     let vehicles = r#"<vehicle id="a" type="car" depart="0"><route edges="S2C C2N"/></vehicle>"#;
     let started = Instant::now();
-    let err = Sumo::launch(&paper(&dir, vehicles).port(port).io_timeout(Duration::from_secs(30))).unwrap_err();
+    let err = Sumo::launch(&junction(&dir, vehicles).port(port).io_timeout(Duration::from_secs(30))).unwrap_err();
     let took = started.elapsed();
     let text = err.to_string();
     assert!(matches!(err, TraciError::Launch(_)), "{text}");
@@ -492,13 +486,13 @@ fn a_taken_port_is_named_not_waited_on() {
     assert!(text.contains(&format!("TraCI port {port} is already in use")), "{text}");
     assert!(text.contains("Address already in use"), "{text}");
 
-    let mut sumo = launch(&paper(&dir, vehicles));
+    let mut sumo = launch(&junction(&dir, vehicles));
     assert_ne!(sumo.port(), port);
     sumo.simulation_step().unwrap();
     drop(taken);
     // A free port given explicitly is used.
-    let free = sim_harness::traci::free_port().unwrap();
-    let mut fixed = launch(&paper(&dir, vehicles).port(free));
+    let free = sumo_traci::free_port().unwrap();
+    let mut fixed = launch(&junction(&dir, vehicles).port(free));
     assert_eq!(fixed.port(), free);
     fixed.simulation_step().unwrap();
 }

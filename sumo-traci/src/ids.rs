@@ -158,7 +158,7 @@ pub mod status {
 /// SUMO's "invalid" double; as a subscription's begin and end it means "from now on, for ever".
 pub const INVALID_DOUBLE: f64 = -1_073_741_824.0;
 
-/// Speed mode with every check off: setSpeed is obeyed exactly (notes, section 7).
+/// Speed mode with every check off: setSpeed is obeyed exactly.
 pub const SPEED_MODE_ALL_CHECKS_OFF: i32 = 32;
 /// SUMO's default speed mode.
 pub const SPEED_MODE_DEFAULT: i32 = 31;

@@ -1,9 +1,9 @@
-//! The one error type of the TraCI client.
+//! The one error type of this crate.
 
 use std::path::PathBuf;
 use std::time::Duration;
 
-use super::response::StepResult;
+use crate::response::StepResult;
 
 /// The result field of a TraCI status response.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -78,7 +78,7 @@ pub enum TraciError {
     /// SUMO could not be started or did not accept the connection; the message includes the tail of SUMO's
     /// output where there is one.
     Launch(String),
-    /// SUMO speaks a TraCI API version other than [`super::API_VERSION`].
+    /// SUMO speaks a TraCI API version other than [`crate::API_VERSION`].
     Version {
         /// The API version SUMO reported.
         api: i32,
@@ -113,6 +113,12 @@ pub enum TraciError {
     },
     /// An earlier I/O error or timeout left the connection in an unknown state; no more commands are sent.
     Broken(String),
+    /// libsumo (feature `libsumo`): SUMO in this process reported an error, or its step result was unusable;
+    /// the message names the call (`starting SUMO: …`, `setSpeed: …`, `simulationStep: …`).
+    Libsumo(String),
+    /// libsumo (feature `libsumo`): a simulation is already open in this process, and libsumo holds one at
+    /// a time.
+    LibsumoBusy,
 }
 
 impl TraciError {
@@ -133,13 +139,13 @@ impl core::fmt::Display for TraciError {
                 for (i, p) in looked.iter().enumerate() {
                     write!(f, "{}{}", if i == 0 { "" } else { ", " }, p.display())?;
                 }
-                write!(f, "; {}", crate::sumo_map::INSTALL_HINT)
+                write!(f, "; {}", crate::INSTALL_HINT)
             }
             TraciError::Launch(message) => write!(f, "cannot start SUMO: {message}"),
             TraciError::Version { api, software } => write!(
                 f,
                 "SUMO ({software}) speaks TraCI API version {api}, this client needs version {}",
-                super::API_VERSION
+                crate::API_VERSION
             ),
             TraciError::Io { context, source } => write!(f, "TraCI I/O error while {context}: {source}"),
             TraciError::Timeout { context, after } => {
@@ -160,6 +166,12 @@ impl core::fmt::Display for TraciError {
                 Ok(())
             }
             TraciError::Broken(why) => write!(f, "TraCI connection unusable after an earlier error: {why}"),
+            TraciError::Libsumo(message) => write!(f, "{message}"),
+            TraciError::LibsumoBusy => write!(
+                f,
+                "libsumo runs one simulation per process and one is open; use the TraCI client for simulations \
+                 side by side"
+            ),
         }
     }
 }

@@ -6,11 +6,11 @@ use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::process::ExitStatus;
 use std::time::{Duration, Instant};
 
-use super::codec::{self, Reader, Value, put_command, put_f64, put_string, put_u8};
-use super::error::{CommandFailure, Result, TraciError};
-use super::ids::{INVALID_DOUBLE, cmd, domain, simulation, vehicle};
-use super::launch::{LaunchConfig, SumoBinary, SumoProcess, locate_sumo};
-use super::response::{StepResult, SubscriptionResult, VarValue, VehicleVars, read_subscription_result};
+use crate::codec::{self, Reader, Value, put_command, put_f64, put_string, put_u8};
+use crate::error::{CommandFailure, Result, TraciError};
+use crate::ids::{INVALID_DOUBLE, cmd, domain, simulation, vehicle};
+use crate::launch::{LaunchConfig, SumoBinary, SumoProcess, locate_sumo};
+use crate::response::{StepResult, SubscriptionResult, VarValue, VehicleVars, read_subscription_result};
 
 /// The TraCI API version this client speaks (SUMO 1.28).
 pub const API_VERSION: i32 = 22;
@@ -611,7 +611,7 @@ impl Sumo {
     }
 
     /// Junction context subscription (0x89, domain vehicles): every vehicle within `range` m of the
-    /// junction, with the variables `vars` (e.g. [`super::VEHICLE_VARS`]), from now on in every
+    /// junction, with the variables `vars` (e.g. [`crate::VEHICLE_VARS`]), from now on in every
     /// [`StepResult::vehicles`]. Returns the current vehicles. Subscribing again replaces the variable set;
     /// only the last junction subscribed fills `vehicles` (others land in [`StepResult::other`]).
     pub fn subscribe_junction_context(

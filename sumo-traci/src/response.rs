@@ -1,10 +1,10 @@
-//! Subscription results and the per-step view of them that the closed loop consumes.
+//! Subscription results and the per-step view of them ([`StepResult`]).
 
 use std::collections::BTreeMap;
 
-use super::codec::{Label, Reader, Value};
-use super::error::{Result, TraciError};
-use super::ids::{cmd, simulation, types, vehicle};
+use crate::codec::{Label, Reader, Value};
+use crate::error::{Result, TraciError};
+use crate::ids::{cmd, simulation, types, vehicle};
 
 /// One variable of a subscription result: the value, or SUMO's error text for that variable.
 pub type VarValue = core::result::Result<Value, String>;

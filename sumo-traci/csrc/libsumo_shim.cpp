@@ -1,12 +1,12 @@
-// The C ABI between sim-harness (Rust) and libsumo, SUMO's TraCI API compiled into this process
+// The C ABI between sumo-traci (Rust) and libsumo, SUMO's TraCI API compiled into this process
 // (feature `libsumo`; built by build.rs against the eclipse-sumo wheel's headers and libsumocpp.so).
 //
 // libsumo's functions take and return C++ standard-library types and report errors by throwing, neither of
 // which may cross into Rust. So every function here catches everything, keeps the message for
-// `rsu_sumo_last_error`, and returns 0 on success, 1 on failure. One step's whole result (time, vehicles with
-// the closed loop's seven variables, departed / arrived / colliding ids, collision records) is written into
-// one buffer owned here, in the layout `sim-harness/src/libsumo.rs` decodes: native-endian u32 counts and
-// lengths, f64 values, strings as u32 length + bytes. The buffer stays valid until the next call.
+// `sumo_traci_last_error`, and returns 0 on success, 1 on failure. One step's whole result (time, every vehicle
+// with seven variables, departed / arrived / colliding ids, collision records) is written into one buffer
+// owned here, in the layout `src/libsumo.rs` decodes: native-endian u32 counts and lengths, f64 values,
+// strings as u32 length + bytes. The buffer stays valid until the next call.
 
 #include <libsumo/libsumo.h>
 
@@ -45,7 +45,7 @@ void put_strings(std::string& out, const std::vector<std::string>& texts) {
     }
 }
 
-// Runs `body`; a thrown error becomes status 1 and the text of `rsu_sumo_last_error`.
+// Runs `body`; a thrown error becomes status 1 and the text of `sumo_traci_last_error`.
 template <typename Body>
 int guarded(const char* what, Body body) {
     try {
@@ -70,13 +70,13 @@ std::string id_of(const char* id, std::size_t len) {
 extern "C" {
 
 // The text of the last failure (valid until the next failing call).
-void rsu_sumo_last_error(const char** text, std::size_t* len) {
+void sumo_traci_last_error(const char** text, std::size_t* len) {
     *text = last_error.data();
     *len = last_error.size();
 }
 
 // Starts the simulation with SUMO's command line `args[0..count]` (args[0] is the program name, ignored).
-int rsu_sumo_start(const char* const* args, const std::size_t* lens, std::size_t count) {
+int sumo_traci_start(const char* const* args, const std::size_t* lens, std::size_t count) {
     return guarded("starting SUMO", [&] {
         std::vector<std::string> command;
         command.reserve(count);
@@ -87,20 +87,20 @@ int rsu_sumo_start(const char* const* args, const std::size_t* lens, std::size_t
     });
 }
 
-int rsu_sumo_set_speed(const char* id, std::size_t len, double speed) {
+int sumo_traci_set_speed(const char* id, std::size_t len, double speed) {
     return guarded("setSpeed", [&] { libsumo::Vehicle::setSpeed(id_of(id, len), speed); });
 }
 
-int rsu_sumo_set_speed_mode(const char* id, std::size_t len, int mode) {
+int sumo_traci_set_speed_mode(const char* id, std::size_t len, int mode) {
     return guarded("setSpeedMode", [&] { libsumo::Vehicle::setSpeedMode(id_of(id, len), mode); });
 }
 
-int rsu_sumo_set_lane_change_mode(const char* id, std::size_t len, int mode) {
+int sumo_traci_set_lane_change_mode(const char* id, std::size_t len, int mode) {
     return guarded("setLaneChangeMode", [&] { libsumo::Vehicle::setLaneChangeMode(id_of(id, len), mode); });
 }
 
 // One simulation step, then its result into the step buffer (see the top of this file).
-int rsu_sumo_step(const char** data, std::size_t* len) {
+int sumo_traci_step(const char** data, std::size_t* len) {
     return guarded("simulationStep", [&] {
         libsumo::Simulation::step();
         std::string& out = step_buffer;
@@ -145,7 +145,7 @@ int rsu_sumo_step(const char** data, std::size_t* len) {
 // Points this process's descriptor 1 at its stderr and returns a new descriptor (close-on-exec) of what was
 // stdout, for a protocol spoken there: whatever SUMO, in this process, prints on stdout then lands in stderr
 // instead of inside a frame. -1 (errno set) on failure, with descriptor 1 unchanged.
-int rsu_divert_stdout_to_stderr() {
+int sumo_traci_divert_stdout_to_stderr() {
     const int saved = fcntl(1, F_DUPFD_CLOEXEC, 3);
     if (saved < 0) {
         return -1;
@@ -159,7 +159,7 @@ int rsu_divert_stdout_to_stderr() {
     return saved;
 }
 
-int rsu_sumo_close() {
+int sumo_traci_close() {
     return guarded("closing SUMO", [] { libsumo::Simulation::close(); });
 }
 

@@ -10,8 +10,8 @@
 //! Reading never panics: every shortage, negative length or unknown type becomes a
 //! [`TraciError::Protocol`] that names what was being read.
 
-use super::error::{Result, StatusKind, TraciError};
-use super::ids::types;
+use crate::error::{Result, StatusKind, TraciError};
+use crate::ids::types;
 
 /// Largest message this client accepts from SUMO (a sanity bound on the 4-byte length), bytes.
 pub const MAX_MESSAGE_LEN: usize = 256 << 20;

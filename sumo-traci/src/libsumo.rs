@@ -1,42 +1,49 @@
-//! SUMO in this process, through libsumo (feature `libsumo`): the closed loop without a TCP round trip per step.
+//! SUMO in this process, through libsumo (feature `libsumo`): a simulation without a TCP round trip per step.
 //!
 //! libsumo is SUMO's TraCI API compiled as a C++ library (the eclipse-sumo wheel ships it, `libsumocpp.so`,
-//! with its headers). A small C++ shim (`csrc/libsumo_shim.cpp`) gives it a C ABI: every call catches SUMO's
-//! exceptions and returns a status, and one call per step returns the whole step (time, the vehicles with the
-//! loop's variables, departed / arrived / colliding ids, collision records) in one buffer, decoded here into
-//! the same [`StepResult`] the TraCI client produces. The loop then runs the same code on either coupling;
-//! `tests/libsumo.rs` checks that both give the same traffic, trip for trip.
+//! with its headers). A small C++ shim (`csrc/libsumo_shim.cpp`, compiled by this crate's build script) gives
+//! it a C ABI: every call catches SUMO's exceptions and returns a status, and one call per step returns the
+//! whole step (time, every vehicle with seven variables, departed / arrived / colliding ids, collision records)
+//! in one buffer, decoded here into the same [`StepResult`] the TraCI client produces, so that code driving
+//! SUMO can run on either.
 //!
 //! What differs from TraCI:
 //! - SUMO's global state makes it **one simulation per process** at a time: [`Libsumo::start`] refuses a
-//!   second one while the first is open (`eval` on libsumo runs its jobs one at a time).
+//!   second one while the first is open ([`TraciError::LibsumoBusy`]).
 //! - SUMO prints its warnings on this process's stderr (and into `--log`), not into a child's pipe.
 //! - A SUMO that *crashes* takes this process with it; an error it reports (bad option, unknown vehicle, a
-//!   failing step) comes back as an `Err` naming the call.
-//! - Vehicles are all vehicles in the network (`Vehicle.getIDList`), where TraCI's loop subscribes to a
-//!   1000 m junction context: on the scenarios' networks (every lane within 1000 m) the same set.
+//!   failing step) comes back as [`TraciError::Libsumo`] naming the call.
+//! - A step reports every vehicle in the network (`Vehicle.getIDList`) with speed, acceleration, position,
+//!   angle, lane position, CO2 emission and lane id (the other [`VehicleVars`] fields are `None`), where a
+//!   TraCI client reports what it subscribed to; with a junction context subscription whose range covers
+//!   the whole network, the same set.
+//!
+//! The build needs a C++17 compiler and SUMO's libsumo headers and library: `$SUMO_HOME` (an eclipse-sumo
+//! install with `include/libsumo/libsumo.h`), else the `.venv` beside this crate's directory
+//! (`.venv/lib/python*/site-packages/sumo`). The binaries find `libsumocpp.so` where it was at build time.
 
 use std::collections::BTreeMap;
 use std::ffi::{OsStr, c_char, c_int};
 use std::os::unix::ffi::OsStrExt;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use crate::traci::{Collision, StepResult, VehicleVars};
+use crate::error::{Result, TraciError};
+use crate::response::{Collision, StepResult, VehicleVars};
 
 unsafe extern "C" {
-    fn rsu_sumo_last_error(text: *mut *const c_char, len: *mut usize);
-    fn rsu_sumo_start(args: *const *const c_char, lens: *const usize, count: usize) -> c_int;
-    fn rsu_sumo_set_speed(id: *const c_char, len: usize, speed: f64) -> c_int;
-    fn rsu_sumo_set_speed_mode(id: *const c_char, len: usize, mode: c_int) -> c_int;
-    fn rsu_sumo_set_lane_change_mode(id: *const c_char, len: usize, mode: c_int) -> c_int;
-    fn rsu_sumo_step(data: *mut *const u8, len: *mut usize) -> c_int;
-    fn rsu_sumo_close() -> c_int;
-    fn rsu_divert_stdout_to_stderr() -> c_int;
+    fn sumo_traci_last_error(text: *mut *const c_char, len: *mut usize);
+    fn sumo_traci_start(args: *const *const c_char, lens: *const usize, count: usize) -> c_int;
+    fn sumo_traci_set_speed(id: *const c_char, len: usize, speed: f64) -> c_int;
+    fn sumo_traci_set_speed_mode(id: *const c_char, len: usize, mode: c_int) -> c_int;
+    fn sumo_traci_set_lane_change_mode(id: *const c_char, len: usize, mode: c_int) -> c_int;
+    fn sumo_traci_step(data: *mut *const u8, len: *mut usize) -> c_int;
+    fn sumo_traci_close() -> c_int;
+    fn sumo_traci_divert_stdout_to_stderr() -> c_int;
 }
 
 /// Sends whatever this process prints on stdout from now on to its stderr, and returns the original stdout.
 ///
-/// For a protocol spoken on stdout (`serve --stdio`) while SUMO runs in this process: SUMO and the libraries it
+/// For a protocol spoken on stdout while SUMO runs in this process: SUMO and the libraries it
 /// loads may write to stdout themselves, and one stray byte there would corrupt a frame. Call it before
 /// anything is written to stdout (Rust's `stdout()` buffer is flushed first, but its lock must not be held).
 pub fn divert_stdout() -> std::io::Result<std::fs::File> {
@@ -44,7 +51,7 @@ pub fn divert_stdout() -> std::io::Result<std::fs::File> {
     use std::os::fd::FromRawFd;
     std::io::stdout().flush()?;
     // SAFETY: no arguments; the call only duplicates descriptors 1 and 2 of this process.
-    let fd = unsafe { rsu_divert_stdout_to_stderr() };
+    let fd = unsafe { sumo_traci_divert_stdout_to_stderr() };
     if fd < 0 {
         return Err(std::io::Error::last_os_error());
     }
@@ -62,7 +69,7 @@ fn last_error() -> String {
     // SAFETY: the shim writes a pointer to and the length of its own `std::string`, which stays alive and
     // unchanged until the next failing call; this process makes no shim call while the copy below is made
     // (a `Libsumo` is used from one thread at a time: it is not `Sync`).
-    unsafe { rsu_sumo_last_error(&mut text, &mut len) };
+    unsafe { sumo_traci_last_error(&mut text, &mut len) };
     if text.is_null() {
         return "libsumo failed without a message".into();
     }
@@ -71,8 +78,8 @@ fn last_error() -> String {
     String::from_utf8_lossy(bytes).into_owned()
 }
 
-fn check(status: c_int) -> Result<(), String> {
-    if status == 0 { Ok(()) } else { Err(last_error()) }
+fn check(status: c_int) -> Result<()> {
+    if status == 0 { Ok(()) } else { Err(TraciError::Libsumo(last_error())) }
 }
 
 /// The open libsumo simulation of this process; closing it (or dropping it) lets another one start.
@@ -85,18 +92,16 @@ pub struct Libsumo {
 
 impl Libsumo {
     /// Starts SUMO with these options (as on `sumo`'s command line: `-c cfg`, `--log file`, …).
-    pub fn start<S: AsRef<OsStr>>(options: &[S]) -> Result<Libsumo, String> {
+    pub fn start<S: AsRef<OsStr>>(options: &[S]) -> Result<Libsumo> {
         if OPEN.swap(true, Ordering::AcqRel) {
-            return Err("libsumo runs one simulation per process and one is open; use the TraCI coupling \
-                        (`--sumo traci`) for simulations side by side"
-                .into());
+            return Err(TraciError::LibsumoBusy);
         }
         let mut args: Vec<&[u8]> = vec![b"sumo"];
         args.extend(options.iter().map(|o| o.as_ref().as_bytes()));
         let pointers: Vec<*const c_char> = args.iter().map(|a| a.as_ptr().cast()).collect();
         let lens: Vec<usize> = args.iter().map(|a| a.len()).collect();
         // SAFETY: `pointers[i]` points to `lens[i]` bytes, all alive for the call; the shim copies them.
-        let started = check(unsafe { rsu_sumo_start(pointers.as_ptr(), lens.as_ptr(), args.len()) });
+        let started = check(unsafe { sumo_traci_start(pointers.as_ptr(), lens.as_ptr(), args.len()) });
         match started {
             Ok(()) => Ok(Libsumo { closed: false, _not_send: std::marker::PhantomData }),
             Err(e) => {
@@ -107,52 +112,52 @@ impl Libsumo {
     }
 
     /// Vehicle.setSpeed (m/s; a negative speed hands the speed back to SUMO's car-following model).
-    pub fn set_speed(&mut self, vehicle: &str, speed_mps: f64) -> Result<(), String> {
+    pub fn set_speed(&mut self, vehicle: &str, speed_mps: f64) -> Result<()> {
         // SAFETY: `vehicle` is `len` valid bytes for the call; the shim copies them.
-        check(unsafe { rsu_sumo_set_speed(vehicle.as_ptr().cast(), vehicle.len(), speed_mps) })
+        check(unsafe { sumo_traci_set_speed(vehicle.as_ptr().cast(), vehicle.len(), speed_mps) })
     }
 
     /// Vehicle.setSpeedMode.
-    pub fn set_speed_mode(&mut self, vehicle: &str, mode: i32) -> Result<(), String> {
+    pub fn set_speed_mode(&mut self, vehicle: &str, mode: i32) -> Result<()> {
         // SAFETY: as in `set_speed`.
-        check(unsafe { rsu_sumo_set_speed_mode(vehicle.as_ptr().cast(), vehicle.len(), mode) })
+        check(unsafe { sumo_traci_set_speed_mode(vehicle.as_ptr().cast(), vehicle.len(), mode) })
     }
 
     /// Vehicle.setLaneChangeMode.
-    pub fn set_lane_change_mode(&mut self, vehicle: &str, mode: i32) -> Result<(), String> {
+    pub fn set_lane_change_mode(&mut self, vehicle: &str, mode: i32) -> Result<()> {
         // SAFETY: as in `set_speed`.
-        check(unsafe { rsu_sumo_set_lane_change_mode(vehicle.as_ptr().cast(), vehicle.len(), mode) })
+        check(unsafe { sumo_traci_set_lane_change_mode(vehicle.as_ptr().cast(), vehicle.len(), mode) })
     }
 
-    /// One simulation step and what the loop reads of it.
-    pub fn step(&mut self) -> Result<StepResult, String> {
+    /// One simulation step and its result (see the module documentation for what it holds).
+    pub fn step(&mut self) -> Result<StepResult> {
         if self.closed {
-            return Err("the libsumo simulation is closed".into());
+            return Err(TraciError::Libsumo("the libsumo simulation is closed".into()));
         }
         let (mut data, mut len) = (std::ptr::null(), 0usize);
         // SAFETY: on success the shim points `data` at `len` bytes of its step buffer, which stays unchanged
         // until the next shim call; they are decoded (copied) before any other call.
-        check(unsafe { rsu_sumo_step(&mut data, &mut len) })?;
+        check(unsafe { sumo_traci_step(&mut data, &mut len) })?;
         if data.is_null() {
-            return Err("libsumo step returned no result".into());
+            return Err(TraciError::Libsumo("libsumo step returned no result".into()));
         }
         // SAFETY: as above.
         let bytes = unsafe { std::slice::from_raw_parts(data, len) };
-        decode_step(bytes).map_err(|e| format!("libsumo step result: {e}"))
+        decode_step(bytes).map_err(|e| TraciError::Libsumo(format!("libsumo step result: {e}")))
     }
 
     /// Ends the simulation (SUMO writes its outputs); another one may start after it.
-    pub fn close(mut self) -> Result<(), String> {
+    pub fn close(mut self) -> Result<()> {
         self.close_now()
     }
 
-    fn close_now(&mut self) -> Result<(), String> {
+    fn close_now(&mut self) -> Result<()> {
         if self.closed {
             return Ok(());
         }
         self.closed = true;
         // SAFETY: no arguments; SUMO's state is torn down by SUMO.
-        let closed = check(unsafe { rsu_sumo_close() });
+        let closed = check(unsafe { sumo_traci_close() });
         OPEN.store(false, Ordering::Release);
         closed
     }
@@ -169,8 +174,12 @@ struct Cursor<'a> {
     bytes: &'a [u8],
 }
 
+/// The decoder's errors are plain messages (naming the field), wrapped into [`TraciError::Libsumo`] by
+/// [`Libsumo::step`].
+type Decoded<T> = core::result::Result<T, String>;
+
 impl<'a> Cursor<'a> {
-    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], String> {
+    fn take(&mut self, n: usize, what: &str) -> Decoded<&'a [u8]> {
         if self.bytes.len() < n {
             return Err(format!("{what}: {n} bytes needed, {} left", self.bytes.len()));
         }
@@ -179,25 +188,25 @@ impl<'a> Cursor<'a> {
         Ok(head)
     }
 
-    fn u32(&mut self, what: &str) -> Result<usize, String> {
+    fn u32(&mut self, what: &str) -> Decoded<usize> {
         let bytes = self.take(4, what)?;
         Ok(u32::from_ne_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]) as usize)
     }
 
-    fn f64(&mut self, what: &str) -> Result<f64, String> {
+    fn f64(&mut self, what: &str) -> Decoded<f64> {
         let bytes = self.take(8, what)?;
         let mut array = [0u8; 8];
         array.copy_from_slice(bytes);
         Ok(f64::from_ne_bytes(array))
     }
 
-    fn string(&mut self, what: &str) -> Result<String, String> {
+    fn string(&mut self, what: &str) -> Decoded<String> {
         let len = self.u32(what)?;
         let bytes = self.take(len, what)?;
         String::from_utf8(bytes.to_vec()).map_err(|_| format!("{what}: not UTF-8"))
     }
 
-    fn strings(&mut self, what: &str) -> Result<Vec<String>, String> {
+    fn strings(&mut self, what: &str) -> Decoded<Vec<String>> {
         let n = self.u32(what)?;
         // Each string takes at least its 4-byte length.
         if n.saturating_mul(4) > self.bytes.len() {
@@ -207,7 +216,7 @@ impl<'a> Cursor<'a> {
     }
 }
 
-fn decode_step(bytes: &[u8]) -> Result<StepResult, String> {
+fn decode_step(bytes: &[u8]) -> Decoded<StepResult> {
     let mut r = Cursor { bytes };
     let time = r.f64("time")?;
     let n = r.u32("vehicle count")?;
