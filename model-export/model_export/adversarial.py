@@ -78,14 +78,6 @@ def _metadata(model: onnx.ModelProto) -> dict[str, str]:
     return {entry.key: entry.value for entry in model.metadata_props}
 
 
-def _set_metadata(model: onnx.ModelProto, key: str, value: str) -> None:
-    for entry in model.metadata_props:
-        if entry.key == key:
-            entry.value = value
-            return
-    model.metadata_props.add(key=key, value=value)
-
-
 def edit(base: onnx.ModelProto, kind: str) -> onnx.ModelProto:
     """`base` with its decoder edited into the adversary `kind` (one of `KINDS`)."""
     if kind not in KINDS:
@@ -109,8 +101,8 @@ def edit(base: onnx.ModelProto, kind: str) -> onnx.ModelProto:
         bias = np.full_like(bias, pre_tanh)
     weight_proto.CopyFrom(numpy_helper.from_array(weight.astype(np.float32), DECODER_WEIGHT))
     bias_proto.CopyFrom(numpy_helper.from_array(bias.astype(np.float32), DECODER_BIAS))
-    _set_metadata(model, contract.META_SOURCE,
-                  f"adversarial:{kind} of {meta.get(contract.META_SOURCE, 'an unnamed model')}")
+    export.replace_metadata(model, {contract.META_SOURCE:
+                                    f"adversarial:{kind} of {meta.get(contract.META_SOURCE, 'an unnamed model')}"})
     return model
 
 

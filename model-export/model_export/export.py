@@ -177,6 +177,15 @@ def doc_string(actor: Actor, seed: int, source: str) -> str:
     )
 
 
+def replace_metadata(model: onnx.ModelProto, values: dict[str, str]) -> None:
+    """Set `values` in the model's metadata, replacing earlier entries of those keys and keeping the others."""
+    kept = [prop for prop in model.metadata_props if prop.key not in values]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    for key, value in values.items():
+        model.metadata_props.add(key=key, value=value)
+
+
 def set_metadata(model: onnx.ModelProto, actor: Actor, seed: int, source: str,
                  extra: dict[str, str] | None = None) -> None:
     """Write the `rsu.*` metadata the Rust loaders read, and any `extra` keys (replacing earlier values of those
@@ -191,11 +200,7 @@ def set_metadata(model: onnx.ModelProto, actor: Actor, seed: int, source: str,
         contract.META_SEED: str(seed),
         contract.META_SOURCE: source,
     }
-    kept = [prop for prop in model.metadata_props if prop.key not in values]
-    del model.metadata_props[:]
-    model.metadata_props.extend(kept)
-    for key, value in values.items():
-        model.metadata_props.add(key=key, value=value)
+    replace_metadata(model, values)
     model.domain = contract.MODEL_DOMAIN
     model.model_version = contract.MODEL_VERSION
     model.doc_string = doc_string(actor, seed, source)
