@@ -223,19 +223,6 @@ pub fn locate_netconvert_in(
     Err(SumoMapError::NetconvertNotFound { looked })
 }
 
-/// `SUMO_HOME` for a binary at `<home>/bin/netconvert`, if that directory holds SUMO's schemas.
-fn sumo_home_of(netconvert: &Path) -> Option<PathBuf> {
-    let home = netconvert.parent()?.parent()?;
-    home.join("data").join("xsd").is_dir().then(|| home.to_path_buf())
-}
-
-/// Whether the file starts with `#!` (the Python wrapper that pip installs into a virtual environment).
-fn is_script(path: &Path) -> bool {
-    use std::io::Read;
-    let mut magic = [0u8; 2];
-    std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut magic)).is_ok() && &magic == b"#!"
-}
-
 /// The first line of `netconvert --version`, e.g. `Eclipse SUMO netconvert 1.28.0`.
 pub fn netconvert_version(netconvert: &Path) -> Result<String, SumoMapError> {
     let output = Command::new(netconvert).arg("--version").output().map_err(|e| SumoMapError::Netconvert {
@@ -271,9 +258,9 @@ pub fn run_netconvert(netconvert: &Path, nodes: &Path, edges: &Path, out: &Path)
     command.arg("--node-files").arg(nodes).arg("--edge-files").arg(edges).arg("--output-file").arg(&raw);
     command.args(NETCONVERT_OPTIONS);
     if std::env::var_os("SUMO_HOME").is_none() {
-        if let Some(home) = sumo_home_of(netconvert) {
+        if let Some(home) = sumo_traci::launch::home_of(netconvert) {
             command.env("SUMO_HOME", home);
-        } else if !is_script(netconvert) {
+        } else if !sumo_traci::launch::is_script(netconvert) {
             // Without SUMO_HOME the schemas would be fetched from the web; skip validation instead. (A virtual
             // environment's `netconvert` is a Python wrapper that sets SUMO_HOME itself.)
             command.args(["--xml-validation", "never"]);

@@ -281,14 +281,16 @@ fn unwrap_script(script: &Path, name: &str) -> Option<PathBuf> {
     package_binaries(venv, name).into_iter().next()
 }
 
-/// Whether the file starts with `#!`.
-fn is_script(path: &Path) -> bool {
+/// Whether the file starts with `#!`: the Python wrapper that pip installs into a virtual environment for each
+/// of SUMO's tools (it sets `SUMO_HOME` itself), rather than the tool's binary.
+pub fn is_script(path: &Path) -> bool {
     let mut magic = [0u8; 2];
     std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut magic)).is_ok() && &magic == b"#!"
 }
 
-/// `SUMO_HOME` for a binary at `<home>/bin/<name>`, if that directory holds SUMO's schemas.
-pub(crate) fn home_of(program: &Path) -> Option<PathBuf> {
+/// `SUMO_HOME` for one of SUMO's binaries at `<home>/bin/<name>` (`sumo`, `netconvert`, …), if that directory
+/// holds SUMO's schemas.
+pub fn home_of(program: &Path) -> Option<PathBuf> {
     let home = program.parent()?.parent()?;
     home.join("data").join("xsd").is_dir().then(|| home.to_path_buf())
 }
