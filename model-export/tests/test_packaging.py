@@ -42,7 +42,7 @@ def test_sumo_is_declared_with_the_pin_that_setup_and_the_harness_name(project: 
     extras = re.search(r'^EXTRAS="([a-z,]+)"$', setup, re.MULTILINE)
     assert extras is not None and {"sumo", "test", "lint"} <= set(extras.group(1).split(","))
     assert 'model-export[$EXTRAS]' in setup
-    assert sumo in (repo_root() / "sim-harness" / "src" / "sumo_map.rs").read_text()  # its install hint
+    assert sumo in (repo_root() / "sumo-traci" / "src" / "launch.rs").read_text()  # the client's install hint
     # What the tests import is in the extras setup.sh installs.
     test_extra = project["project"]["optional-dependencies"]["test"]
     assert any(r.startswith("mo-gymnasium==") for r in test_extra) and any(r.startswith("pytest==") for r in test_extra)
