@@ -11,10 +11,13 @@ For each demand and test seed (`select_checkpoint.TEST_SEEDS`, which nothing was
   difference per seed with its interval (the same traffic for both);
 - the trade-off: the relative span of the front's ends in mean speed and petrol CO₂ rate, Spearman's ρ of
   speed and CO₂ against ω and the slope of `Δ_F` against ω (the harness's own fits, per seed);
+- every ω in per-trip terms (mean travel time, CO₂ per petrol trip), paired with the baseline that emits least
+  per petrol trip, so that a point inside the front shows where it beats the best baseline;
 - collisions with the shield on and off, and served demand (trips completed, and planned for the baselines).
 
 Every figure comes from the harness's reports (`report.json`, `baselines.json`); this module only runs the
-harness and aggregates over seeds. Finished evaluations and baselines are reused when rerun. Writes
+harness and aggregates over seeds. When rerun, the baselines (which do not depend on the model) are reused, and
+the harness reuses each finished evaluation job whose model digest, code and settings match. Writes
 `claims.json` and `claims.md` (the tables for the docs) into `--out`.
 """
 
@@ -73,9 +76,9 @@ def sweep(args: argparse.Namespace, harness: Path) -> None:
                                       f"{args.duration:g}", "--fcfs-no-shield", "--out", str(baselines.parent)],
                             where / "baselines.log")
             for shield in ("on", "off"):
+                # Always through the harness: it reuses a finished job only when the model's digest, the code
+                # and the settings match, so a new model never inherits the last one's reports.
                 out = where / f"shield-{shield}"
-                if (out / "report.json").is_file():
-                    continue
                 run_harness(harness, ["eval", "--model", str(args.model), "--scenario", "paper", "--demand",
                                       f"{demand:g}", "--seed", str(seed), "--duration", f"{args.duration:g}",
                                       "--omegas", str(args.omegas), "--shield", shield, "--sumo", args.sumo,
@@ -129,6 +132,25 @@ def summarise_demand(args: argparse.Namespace, demand: float) -> dict[str, Any]:
                                           for e, c in zip(emission, co2, strict=True)]),
         })
 
+    # Every ω in per-trip terms, paired with the baseline that emits least per petrol trip (chosen on the
+    # baselines' own figures): where on the front a policy is cleaner or quicker per trip than the best of them.
+    cleanest = min(comparisons, key=lambda c: math.inf if c["co2_per_petrol_trip_g"] is None
+                   else c["co2_per_petrol_trip_g"]["mean"])["baseline"] if comparisons else None
+    per_omega = []
+    for i, record in enumerate(sorted(on[0]["records"], key=lambda r: r["omega"])):
+        at = [sorted(r["records"], key=lambda r: r["omega"])[i] for r in on]
+        row: dict[str, Any] = {"omega": record["omega"],
+                               "mean_travel_time_s": interval([a["mean_travel_time_s"] for a in at]),
+                               "co2_per_petrol_trip_g": interval([a["co2_per_petrol_trip_g"] for a in at])}
+        if cleanest is not None:
+            rows = [b[cleanest] for b in base]
+            row["against"] = cleanest
+            row["travel_time_difference_s"] = interval([difference(a["mean_travel_time_s"], r["mean_travel_time_s"])
+                                                        for a, r in zip(at, rows, strict=True)])
+            row["co2_difference_g"] = interval([difference(a["co2_per_petrol_trip_g"], r["co2_per_petrol_trip_g"])
+                                                for a, r in zip(at, rows, strict=True)])
+        per_omega.append(row)
+
     def span(key: str) -> list[float | None]:
         return [None if e[key] is None or p[key] is None or not e[key] else abs(p[key] - e[key]) / e[key]
                 for e, p in zip(emission, performance, strict=True)]
@@ -152,6 +174,7 @@ def summarise_demand(args: argparse.Namespace, demand: float) -> dict[str, Any]:
             "trips": of(emission, "trips"),
         },
         "baselines": comparisons,
+        "per_omega": per_omega,
         "trade_off": {
             "speed_span": interval(span("mean_speed_mps")),
             "co2_rate_span": interval(span("mean_petrol_co2_g_s")),
@@ -219,6 +242,16 @@ def markdown(summaries: list[dict[str, Any]]) -> str:
         for b in s["baselines"]:
             lines.append(f"| {b['baseline']} | {fmt(b['mean_travel_time_s'])} | {fmt(b['co2_per_petrol_trip_g'])} | "
                          f"{fmt(b['trips'], 0)} / {fmt(b['planned'], 0)} | {b['collisions']} |")
+        if s["per_omega"] and "against" in s["per_omega"][0]:
+            against = s["per_omega"][0]["against"]
+            lines += ["", f"Every ω per trip, and paired against {against} (the baseline with the least CO₂ per "
+                      "petrol trip; negative: the policy is quicker or cleaner):", "",
+                      "| ω | mean travel time (s) | CO₂ per petrol trip (g) | travel time difference (s) | "
+                      "CO₂ difference (g) |", "|---:|---:|---:|---:|---:|"]
+            lines += [f"| {row['omega']:.1f} | {fmt(row['mean_travel_time_s'])} | "
+                      f"{fmt(row['co2_per_petrol_trip_g'])} | {fmt(row['travel_time_difference_s'])} | "
+                      f"{fmt(row['co2_difference_g'])} |"
+                      for row in s["per_omega"]]
         lines += ["", "| claim | holds | evidence (mean ± 95 % interval over seeds) |", "|---|---|---|"]
         verdict = {True: "yes", False: "**no**", None: "n/a"}
         lines += [f"| {claim} | {verdict[ok]} | {evidence} |" for claim, ok, evidence in claims_of(s)]

@@ -111,10 +111,20 @@ def test_the_sweep_and_its_summary(paper_run: Path, tmp_path: Path) -> None:
         assert b["planned"]["mean"] >= b["trips"]["mean"] > 0
     fcfs = next(b for b in summary["baselines"] if b["baseline"] == "fcfs")
     assert fcfs["travel_time_difference_s"]["n"] == 2
+    assert [row["omega"] for row in summary["per_omega"]] == [0.0, 0.5, 1.0]
+    assert all(row["against"] == summary["per_omega"][0]["against"] and row["co2_difference_g"]["n"] == 2
+               for row in summary["per_omega"])
     text = (out / "claims.md").read_text()
     assert "| 0 collisions with the shield | yes |" in text
     assert "performance end quicker than fcfs" in text
-    # Rerun: everything is reused; --summary-only runs nothing at all.
-    mtime = (out / "demand1200" / "seed2001" / "shield-on" / "report.json").stat().st_mtime
+    # --summary-only runs nothing at all.
+    report = out / "demand1200" / "seed2001" / "shield-on" / "report.json"
+    first_model = json.loads(report.read_text())["config"]["model"]
+    mtime = report.stat().st_mtime
     assert claims.main([*common, "--summary-only"]) == 0
-    assert (out / "demand1200" / "seed2001" / "shield-on" / "report.json").stat().st_mtime == mtime
+    assert report.stat().st_mtime == mtime
+    # Rerun with another model: its evaluations are its own, not the first model's reused.
+    other = next(actor for actor in sorted((paper_run / "evals").glob("step*/actor.onnx"))
+                 if actor.read_bytes() != model.read_bytes())
+    assert claims.main([*common[:1], str(other), *common[2:]]) == 0
+    assert json.loads(report.read_text())["config"]["model"] != first_model
