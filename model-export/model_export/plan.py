@@ -468,7 +468,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         plan_path = args.plan.resolve()
         plan = load_plan(plan_path)
         if args.command == "status":
-            return print_status(plan, args.runs, args.json)
+            try:
+                return print_status(plan, args.runs, args.json)
+            except BrokenPipeError:  # `plan status | head`: the reader has what it wanted
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                return 0
         if args.command == "collect":
             if collect(plan, args.runs, args.into) == 0:
                 print(f"no run of the plan has logs in {args.runs} yet")
