@@ -11,8 +11,10 @@
 # target/release/sim-harness, and $SOAK_SUMO (traci, the default, or libsumo with a harness built with
 # --features libsumo) how it talks to SUMO.
 # Each sweep is `sim-harness eval --duration HOURS*3600 --omegas OMEGAS --shield on|off --demand D` into
-# results/soak/<demand>_shield_<on|off>[_<adversary>]/ (log beside it); rerunning resumes from the finished jobs.
-# The table is printed and written to results/soak/summary.txt. Exits 1 if a sweep failed (the others still run).
+# $SOAK_OUT/<demand>_shield_<on|off>[_<adversary>]/ (log beside it; $SOAK_OUT defaults to results/soak, and a soak
+# longer than a session belongs outside the work tree, e.g. SOAK_OUT=~/rsu-runs/soak); rerunning resumes from the
+# finished jobs. The table is printed and written to $SOAK_OUT/summary.txt. Exits 1 if a sweep failed (the others
+# still run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 hours=${1:-10}
@@ -39,7 +41,7 @@ done
 python=python3
 [[ -x .venv/bin/python ]] && python=.venv/bin/python
 export PATH="$PWD/.venv/bin:$PATH"
-out=results/soak
+out=${SOAK_OUT:-results/soak}
 mkdir -p "$out"
 if [[ -n "${SIM_HARNESS:-}" ]]; then
   bin=$SIM_HARNESS
@@ -82,13 +84,15 @@ for run in $sweep_list; do
   fi
 done
 
-"$python" - "$out" "$hours" "$omegas" "${sweeps[@]}" <<'PY'
+SOAK_MODEL_LINE="$model (sha256 $(sha256sum "$model" | cut -c1-16))" \
+  "$python" - "$out" "$hours" "$omegas" "${sweeps[@]}" <<'PY'
 import json, os, sys
 
 out, hours, omegas, names = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4:]
 head = f"{'sweep':<24} {'veh/h':>6} {'shield':>6} {'runs':>5} {'sim h':>7} {'trips':>8} {'collisions':>10} " \
        f"{'per run':>8} {'max/run':>8} {'per sim h':>10} {'stalled':>8}"
-lines = [f"soak: {omegas} ω (adversaries: 1) x {hours:g} simulated h per sweep", head]
+lines = [f"soak: {omegas} ω (adversaries: 1) x {hours:g} simulated h per sweep; model {os.environ['SOAK_MODEL_LINE']}",
+         head]
 for name in names:
     path = os.path.join(out, name, "report.json")
     try:
