@@ -12,25 +12,38 @@ cd "$(dirname "$0")/.."
 # incremental state.
 echo "== disk: $(df -h --output=avail . | tail -1 | tr -d ' ') free in $(df --output=target . | tail -1)"
 if [ "${CI:-}" = true ]; then export CARGO_INCREMENTAL=0; fi
-scripts/setup.sh
+# stage NAME CMD...: runs CMD under a "== NAME" header and records its wall time; the table of every stage's
+# time is printed at the end, on failure too, so a slow or failing stage names itself.
+timings=()
+stage() {
+  local name=$1 t0=$SECONDS
+  shift
+  echo "== $name"
+  "$@"
+  timings+=("$(printf '%6ss  %s' $((SECONDS - t0)) "$name")")
+}
+report() {
+  local rc=$?
+  printf '\n== stage times (total %ss)\n' "$SECONDS"
+  printf '%s\n' "${timings[@]}"
+  [ "$rc" -eq 0 ] && echo "all tests passed"
+}
+trap report EXIT
 
-echo "== cargo fmt --check"
-cargo fmt --all -- --check
-echo "== ruff and mypy (model-export; configured in its pyproject.toml)"
-(cd model-export && ../.venv/bin/ruff check model_export tests && ../.venv/bin/mypy)
-echo "== cargo clippy (all targets, all features, -D warnings)"
-cargo clippy --workspace --all-targets --all-features -- -D warnings
-echo "== cargo doc (no deps, all features, -D warnings: broken or private intra-doc links, bad HTML)"
-RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --workspace --all-features
-echo "== cargo test --workspace"
-cargo test --workspace
-echo "== libsumo (SUMO in-process): sumo-traci's backend, and the harness's same traffic as over TraCI"
-cargo test -p sumo-traci --features libsumo
-cargo test -p sim-harness --features libsumo --test libsumo -- libsumo both_couplings
-echo "== pytest model-export"
-.venv/bin/python -m pytest model-export -q
-echo "== ARM: thumbv7em-none-eabihf image and aarch64 tests under qemu"
-scripts/cross.sh
-echo "== fuzz: each cargo-fuzz target for a bounded time (nightly)"
-scripts/fuzz.sh "${FUZZ_SECONDS:-60}"
-echo "all tests passed"
+stage "setup (scripts/setup.sh)" scripts/setup.sh
+stage "cargo fmt --check" cargo fmt --all -- --check
+lint_python() { (cd model-export && ../.venv/bin/ruff check model_export tests && ../.venv/bin/mypy); }
+stage "ruff and mypy (model-export; configured in its pyproject.toml)" lint_python
+stage "cargo clippy (all targets, all features, -D warnings)" \
+  cargo clippy --workspace --all-targets --all-features -- -D warnings
+# -D warnings: broken or private intra-doc links, bad HTML.
+stage "cargo doc (no deps, all features, -D warnings)" \
+  env RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --workspace --all-features
+stage "cargo test --workspace" cargo test --workspace
+# libsumo: sumo-traci's in-process backend, and the harness's same traffic as over TraCI.
+stage "libsumo: sumo-traci" cargo test -p sumo-traci --features libsumo
+stage "libsumo: the harness against TraCI" \
+  cargo test -p sim-harness --features libsumo --test libsumo -- libsumo both_couplings
+stage "pytest model-export" .venv/bin/python -m pytest model-export -q
+stage "ARM: thumbv7em-none-eabihf image and aarch64 tests under qemu" scripts/cross.sh
+stage "fuzz: each cargo-fuzz target for ${FUZZ_SECONDS:-60}s (nightly)" scripts/fuzz.sh "${FUZZ_SECONDS:-60}"
