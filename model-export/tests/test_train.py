@@ -282,40 +282,24 @@ def test_paper_training_episodes_default_to_300_simulated_seconds() -> None:
             train.parse_args(["--scenario", "paper", "--seed", "1", "--episode-duration", bad])
 
 
-def test_a_two_learner_run_resumes_as_it_would_have_gone_on(tmp_path: Path) -> None:
-    """With --learners 2 every update is shared by a second process; the run stays reproducible and resumable
-    (the learners restart as copies of the checkpoint's agent)."""
-    two = ("--learners", "2", "--lead-share", "0.4")  # unequal shares: the split's other path
-    uninterrupted = run(tmp_path / "straight", 300, *two)
-    run(tmp_path / "resumed", 150, *two)
-    resumed = run(tmp_path / "resumed", 300, *two, "--resume")
-    assert resumed.step == uninterrupted.step and resumed.episodes == uninterrupted.episodes
-    assert_same_run(tmp_path / "resumed", tmp_path / "straight")
-    # Learner 0's waits at the gradient barriers are a part of its learning time.
-    rows = read_csv(tmp_path / "straight" / "training.csv")
-    assert all(0.0 <= float(r["learn_wait_s"]) <= float(r["learn_s"]) for r in rows)
-
-
-def test_updates_every_other_step_resume_exactly(tmp_path: Path) -> None:
-    """`--update-every 2`: one update on every second step after the start steps, resumable like any run."""
-    uninterrupted = run(tmp_path / "straight", 300, "--update-every", "2")
+def test_a_run_with_every_option_of_the_plan_resumes_exactly(tmp_path: Path) -> None:
+    """The options the training plan uses together, in one run: `--learners 2` (every update shared by a second
+    process; unequal shares take the split's other path), `--update-every 2` (one update every second step after
+    the start steps) and `--batch-vehicles` (minibatches sized by vehicles instead of graphs). The run is as
+    reproducible and resumable as any: the learners restart as copies of the checkpoint's agent."""
+    options = ("--learners", "2", "--lead-share", "0.4", "--update-every", "2", "--batch-vehicles", "60")
+    uninterrupted = run(tmp_path / "straight", 300, *options)
     rows = read_csv(tmp_path / "straight" / "training.csv")
     assert int(rows[-1]["updates"]) == (uninterrupted.step - 100 + 1) // 2
-    run(tmp_path / "resumed", 150, "--update-every", "2")
-    run(tmp_path / "resumed", 300, "--update-every", "2", "--resume")
+    # Learner 0's waits at the gradient barriers are a part of its learning time.
+    assert all(0.0 <= float(r["learn_wait_s"]) <= float(r["learn_s"]) for r in rows)
+    run(tmp_path / "resumed", 150, *options)
+    resumed = run(tmp_path / "resumed", 300, *options, "--resume")
+    assert resumed.step == uninterrupted.step and resumed.episodes == uninterrupted.episodes
     assert_same_run(tmp_path / "resumed", tmp_path / "straight")
-
-
-def test_a_run_with_minibatches_sized_by_vehicles_resumes_exactly(tmp_path: Path) -> None:
-    """`--batch-vehicles` replaces `--batch-size`; the run is as reproducible and resumable as any."""
-    sized = ("--batch-vehicles", "60")
-    uninterrupted = run(tmp_path / "straight", 300, *sized)
-    run(tmp_path / "resumed", 150, *sized)
-    resumed = run(tmp_path / "resumed", 300, *sized, "--resume")
-    assert resumed.step == uninterrupted.step
-    assert_same_run(tmp_path / "resumed", tmp_path / "straight")
-    with pytest.raises(train.TrainError, match="batch_vehicles"):  # a checkpoint keeps how it was trained
-        run(tmp_path / "resumed", 450, "--resume")
+    # A checkpoint keeps how it was trained.
+    with pytest.raises(train.TrainError, match="batch_vehicles"):
+        run(tmp_path / "resumed", 450, "--learners", "2", "--lead-share", "0.4", "--update-every", "2", "--resume")
 
 
 @pytest.mark.parametrize("extra", [["--lead-share", "0.4"], ["--learners", "2", "--lead-share", "1"]])
