@@ -48,7 +48,7 @@ use rsu_runtime::model::Policy;
 use serde::Serialize;
 
 use crate::closed_loop::{self, Coupling, LoopConfig};
-use crate::metrics::TripMetrics;
+use crate::metrics::{ServedDemand, TripMetrics};
 use crate::scenario::{self, Demand, JunctionControl, PlannedVehicle, PoissonForm, Powertrain, ScenarioSpec, TripInfo};
 
 /// Decision period, s (the policy's clock advances this much per call).
@@ -466,6 +466,10 @@ pub struct BaselineResult {
     pub planned: Option<usize>,
     /// Completed trips (collided or unfinished vehicles excluded): the served demand.
     pub trips: usize,
+    /// Served against offered demand, with the wait of the vehicles still queued to enter (`None` where the
+    /// demand is drawn by SUMO, and in files that do not record it).
+    #[serde(default)]
+    pub served: Option<ServedDemand>,
     /// Mean travel time from the planned departure, s.
     pub mean_travel_time_s: Option<f64>,
     /// 95th percentile of the travel time (nearest rank), s.
@@ -522,6 +526,7 @@ impl BaselineResult {
             fairness_gap_s: per_trip.fairness_gap_s,
             collisions,
             planned: None,
+            served: None,
             demand_veh_h: None,
             duration_s: None,
             seed: None,
@@ -558,6 +563,10 @@ pub fn run_sumo_baseline(
     let output = scenario::sumo_command()?
         .arg("-c")
         .arg(&files.config)
+        // Vehicles still in the network at the end get a record too (arrival −1): with the arrived ones they are
+        // the vehicles that entered, which the served demand needs.
+        .arg("--tripinfo-output.write-unfinished")
+        .arg("true")
         .arg("--log")
         .arg(work_dir.join("sumo.log"))
         .output()
@@ -572,7 +581,30 @@ pub fn run_sumo_baseline(
     }
     let infos = scenario::read_tripinfos(&files.tripinfo)?;
     let collisions = scenario::read_collisions(&files.collisions)?.len();
-    Ok(BaselineResult::from_tripinfos(control.name(), &infos, collisions).with_run(&spec, seed, &files.vehicles))
+    let mut result =
+        BaselineResult::from_tripinfos(control.name(), &infos, collisions).with_run(&spec, seed, &files.vehicles);
+    if result.planned.is_some() {
+        let entered: std::collections::HashSet<&str> = infos.iter().map(|t| t.id.as_str()).collect();
+        let served = ServedDemand::at_end(
+            files.end_s,
+            files.vehicles.iter().map(|v| (v.depart_s(), entered.contains(v.id.as_str()))),
+            result.trips,
+        );
+        // SUMO's own end-of-run counts must agree with what the trip records and the plan say.
+        let stats = scenario::read_statistics(&files.statistics)?;
+        if (stats.inserted, stats.waiting) != (served.departed, served.waiting_to_enter) {
+            return Err(format!(
+                "{}: SUMO counts {} vehicles inserted and {} waiting to enter, the trip records and the plan {} and {}",
+                files.statistics.display(),
+                stats.inserted,
+                stats.waiting,
+                served.departed,
+                served.waiting_to_enter
+            ));
+        }
+        result.served = Some(served);
+    }
+    Ok(result)
 }
 
 /// Runs the FCFS reservation baseline on `spec` through the RSU in the closed loop (shield on or off) in
@@ -625,5 +657,7 @@ fn run_rsu_baseline<P: Policy<N_MAX, E_MAX>>(
     let infos = scenario::read_tripinfos(&result.tripinfo)?;
     // The loop ran the route file `scenario::write` made from exactly this plan.
     let planned = scenario::plan(spec, seed)?;
-    Ok(BaselineResult::from_tripinfos(name, &infos, result.collisions).with_run(spec, seed, &planned))
+    let mut summary = BaselineResult::from_tripinfos(name, &infos, result.collisions).with_run(spec, seed, &planned);
+    summary.served = summary.planned.is_some().then_some(result.served);
+    Ok(summary)
 }

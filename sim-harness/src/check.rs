@@ -97,7 +97,7 @@ pub struct Verdict {
     pub metrics_found: bool,
     /// Every claim, in the order the text output lists them.
     pub claims: Vec<Claim>,
-    /// Regression guards that fail (the command exits 1 when there is any).
+    /// Regression guards that fail (the command exits 3 when there is any).
     pub regressions: usize,
 }
 

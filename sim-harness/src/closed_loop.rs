@@ -14,7 +14,7 @@
 //! exactly the graph, shield, reward and metrics code of deployment (`sim-harness serve`, `PROTOCOL.md`).
 
 use std::cell::RefCell;
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
@@ -29,7 +29,7 @@ use rsu_runtime::model::Policy;
 use rsu_runtime::rsu::{Rsu, RsuConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::metrics::{Reward, Trip, VehicleStep, fairness_gap};
+use crate::metrics::{Reward, ServedDemand, Trip, VehicleStep, fairness_gap};
 use crate::scenario::{self, PlannedVehicle, ScenarioFiles, ScenarioSpec};
 use crate::sumo_map::{self, SumoMap};
 use sumo_traci::ids::vehicle;
@@ -175,6 +175,9 @@ pub struct RunResult {
     pub planned: usize,
     /// Planned vehicles that entered the network.
     pub departed: usize,
+    /// Served against offered demand at the end of the run, with the wait of the vehicles still queued to
+    /// enter (all zero for a demand SUMO draws itself: the offered demand is unknown).
+    pub served: ServedDemand,
     /// Completed trips (collided vehicles excluded).
     pub trips: Vec<Trip>,
     /// Per-step records.
@@ -381,6 +384,8 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     tracked: BTreeMap<String, Tracked>,
     next_id: u32,
     departed: usize,
+    /// Planned vehicles that entered the network.
+    entered: HashSet<String>,
     frame: [u8; MAX_COBS_FRAME_LEN],
     /// RSU vehicle number → the vehicles reported in the last step.
     by_number: HashMap<u32, Reported>,
@@ -410,6 +415,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             tracked: BTreeMap::new(),
             next_id: 1,
             departed: 0,
+            entered: HashSet::new(),
             frame: [0u8; MAX_COBS_FRAME_LEN],
             by_number: HashMap::new(),
             recent: VecDeque::with_capacity(KEPT_DECISIONS + 1),
@@ -423,6 +429,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 collisions: 0,
                 planned: prepared.plan.len(),
                 departed: 0,
+                served: ServedDemand::default(),
                 trips: Vec::new(),
                 step_records: Vec::new(),
                 collision_forensics: Vec::new(),
@@ -459,7 +466,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
         let now_ms = (step.time * 1000.0).round() as u64;
         self.now_ms = now_ms;
         self.time_s = step.time;
-        let collided: std::collections::HashSet<&str> = step.colliding.iter().map(String::as_str).collect();
+        let collided: HashSet<&str> = step.colliding.iter().map(String::as_str).collect();
         let forensics = self.recent.len().saturating_sub(FORENSICS_DECISIONS)..;
         for id in &step.colliding {
             let records = self.recent.range(forensics.clone()).flatten().filter(|r| &r.vehicle == id);
@@ -480,6 +487,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 self.tracked.insert(id.clone(), t);
                 self.next_id += 1;
                 self.departed += 1;
+                self.entered.insert(id.clone());
             }
             // Speed mode 32: every SUMO check off, the RSU (or the vehicle's own planner) is in charge.
             link.command(id, Command::SpeedMode(SPEED_MODE_ALL_CHECKS_OFF));
@@ -684,6 +692,12 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     fn finish(mut self) -> Result<RunResult, String> {
         self.result.wall_s = self.started.elapsed().as_secs_f64();
         self.result.departed = self.departed;
+        let entered = &self.entered;
+        self.result.served = ServedDemand::at_end(
+            self.time_s,
+            self.prepared.plan.iter().map(|(id, v)| (v.depart_s(), entered.contains(id))),
+            self.result.trips.len(),
+        );
         let stats = self.rsu.stats();
         self.result.reports_accepted = stats.reports;
         self.result.reports_implausible = stats.rejected_not_fresh

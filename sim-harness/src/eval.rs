@@ -27,7 +27,7 @@ use rsu_runtime::onnx::write_atomically;
 use serde::{Deserialize, Serialize};
 
 use crate::closed_loop::{self, Coupling, LoopConfig, RunResult};
-use crate::metrics::TripMetrics;
+use crate::metrics::{ServedDemand, TripMetrics};
 use crate::pareto::{self, Clustering, LinearFit, Point};
 use crate::scenario::{self, ScenarioSpec};
 use crate::sumo_map;
@@ -78,6 +78,13 @@ pub struct EvalConfig {
     pub backend: String,
     /// Label of the model (recorded, and part of a job's identity).
     pub model: String,
+    /// The model's `rsu.source` metadata (`seeded-init`, `train:<scenario>:seed<S>:step<N>`, …), recorded so
+    /// that a report says what it evaluated (`None` without the key, and in reports that do not record it).
+    #[serde(default)]
+    pub model_source: Option<String>,
+    /// The harness that ran the sweep ([`crate::harness_version`]; `None` in reports that do not record it).
+    #[serde(default)]
+    pub harness: Option<String>,
     /// Safety shield on.
     pub shield: bool,
     /// Worker threads.
@@ -241,6 +248,9 @@ pub struct JobResult {
     pub stalled_at_s: Option<f64>,
     /// Finished trips.
     pub trips: Vec<TripSummary>,
+    /// Served against offered demand. (All zero in a job file that does not record it.)
+    #[serde(default)]
+    pub served: ServedDemand,
     /// Wall time of the closed loop, s.
     pub wall_s: f64,
 }
@@ -263,6 +273,7 @@ impl JobResult {
             crash_steps: r.step_records.iter().filter(|s| s.collisions > 0).count(),
             stalled_at_s: r.stalled_at_s,
             trips: Vec::new(),
+            served: r.served,
             wall_s: r.wall_s,
         };
         for s in r.step_records.iter().filter(|s| s.vehicles > 0) {
@@ -336,6 +347,15 @@ pub struct OmegaRecord {
     pub stalled_episodes: usize,
     /// Finished trips.
     pub trips: usize,
+    /// Served against offered demand, the episodes pooled. (All zero in a report that does not record it.)
+    #[serde(default)]
+    pub served: ServedDemand,
+    /// Completed trips over offered vehicles (`None` when none was offered or the report does not record it).
+    #[serde(default)]
+    pub served_fraction: Option<f64>,
+    /// Mean wait of the vehicles still queued to enter at the end, s (`None` when none waits).
+    #[serde(default)]
+    pub mean_waiting_delay_s: Option<f64>,
     /// Petrol trips.
     pub petrol_trips: usize,
     /// Electric trips.
@@ -374,6 +394,7 @@ impl OmegaRecord {
         let ref_mean_co2_mg_s = ratio(sum(|j| j.step_mean_co2_mg_s_sum), steps);
         let reward = |k: usize| ratio(jobs.iter().map(|j| j.reward_sums[k]).sum::<f64>(), steps);
         let collisions = count(|j| j.collisions);
+        let served: ServedDemand = jobs.iter().map(|j| j.served).sum();
         OmegaRecord {
             index,
             omega,
@@ -391,6 +412,9 @@ impl OmegaRecord {
             crashes_per_1000_episodes: ratio(collisions as f64 * 1000.0, jobs.len()).unwrap_or(0.0),
             stalled_episodes: jobs.iter().filter(|j| j.stalled_at_s.is_some()).count(),
             trips: per_trip.trips,
+            served,
+            served_fraction: served.served_fraction(),
+            mean_waiting_delay_s: served.mean_waiting_delay_s(),
             petrol_trips: per_trip.petrol_trips,
             electric_trips: per_trip.trips - per_trip.petrol_trips,
             mean_travel_time_s: per_trip.mean_travel_time_s,
@@ -741,10 +765,10 @@ pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
     let header = "omega,episodes,mean_speed_mps,mean_petrol_co2_g_s,ref_mean_speed_mps,ref_mean_co2_mg_s,r_eff,\
                   r_env,r_saf,r_omega,collisions,crashes_per_1000_episodes,trips,petrol_trips,electric_trips,\
                   mean_travel_time_s,co2_per_petrol_trip_g,fairness_gap_s,paper_front,reference_front,\
-                  stalled_episodes";
+                  stalled_episodes,offered,departed,waiting_to_enter,mean_waiting_delay_s";
     let per_omega = csv(header, &report.records, |r| {
         format!(
-            "{:.4},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{},{}",
+            "{:.4},{},{},{},{},{},{},{},{},{},{},{:.1},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.omega,
             r.episodes,
             opt(r.mean_speed_mps),
@@ -766,6 +790,10 @@ pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
             on_front(r.index, &report.fronts.paper),
             on_front(r.index, &report.fronts.reference),
             r.stalled_episodes,
+            r.served.offered,
+            r.served.departed,
+            r.served.waiting_to_enter,
+            opt(r.served.mean_waiting_delay_s()),
         )
     });
     write("per_omega.csv", per_omega)?;
@@ -999,6 +1027,8 @@ pub struct EvalSummary {
     pub reference: FrontSummary,
     /// ω with stalled episodes (no trip finished for a long time with vehicles in the network).
     pub stalled: Vec<StalledOmega>,
+    /// Served against offered demand over the whole sweep.
+    pub served: ServedDemand,
 }
 
 /// One front of an [`EvalSummary`].
@@ -1027,6 +1057,8 @@ pub struct FrontPolicy {
     pub fairness_gap_s: Option<f64>,
     /// Collisions.
     pub collisions: usize,
+    /// Served against offered demand.
+    pub served: ServedDemand,
     /// K-means group (paper front only).
     pub cluster: Option<String>,
 }
@@ -1064,6 +1096,7 @@ impl EvalSummary {
                         mean_petrol_co2_g_s: r.mean_petrol_co2_g_s,
                         fairness_gap_s: r.fairness_gap_s,
                         collisions: r.collisions,
+                        served: r.served,
                         cluster,
                     })
                 })
@@ -1085,6 +1118,7 @@ impl EvalSummary {
                 .filter(|r| r.stalled_episodes > 0)
                 .map(|r| StalledOmega { omega: r.omega, stalled_episodes: r.stalled_episodes, episodes: r.episodes })
                 .collect(),
+            served: report.records.iter().map(|r| r.served).sum(),
         }
     }
 }

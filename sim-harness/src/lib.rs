@@ -16,3 +16,9 @@ pub mod sumo_map;
 pub mod table;
 pub mod training;
 pub mod xml;
+
+/// This harness as its outputs record it: the crate's version and the fingerprint of the code that decides what
+/// a run measures ([`eval::CODE_FINGERPRINT`]), so a result says which code made it.
+pub fn harness_version() -> String {
+    format!("sim-harness {} (code {})", env!("CARGO_PKG_VERSION"), eval::CODE_FINGERPRINT)
+}

@@ -8,8 +8,10 @@
 //! - `R_saf`: −10 in a step with a collision, −1 when every vehicle stands still, else 0.
 //! - `R_ω = ω·R_eff + (1−ω)·R_env + R_saf`.
 //! - `Δ_F`: mean travel time of petrol trips minus that of electric trips, per unique trip, seconds.
+//! - Served demand ([`ServedDemand`]): offered, departed and arrived vehicles, and the wait of those still
+//!   queued to enter, so that a policy which starves the junction cannot look fast on its finished trips.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// CO₂ normalisation of `R_env`, mg/s: the reference's 50 g/s. A collision ends an episode, so the penalty
 /// must cost more than the discounted emission term of carrying on, or a policy for small ω learns that
@@ -154,9 +156,89 @@ impl TripMetrics {
     }
 }
 
+/// Served against offered demand at the end of a run. A travel time counts only the trips that finished, so a
+/// policy that lets few vehicles in looks fast on them; this counts the rest: the vehicles due to enter that
+/// never did, and how long they have waited.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ServedDemand {
+    /// Vehicles due to enter by the end of the run (planned departure at or before it): the offered demand.
+    pub offered: usize,
+    /// Of them, those that entered the network.
+    pub departed: usize,
+    /// Completed trips (collided vehicles excluded).
+    pub arrived: usize,
+    /// Offered vehicles still waiting to enter at the end.
+    pub waiting_to_enter: usize,
+    /// Σ over those of the wait since their planned departure, s.
+    pub waiting_delay_sum_s: f64,
+}
+
+impl ServedDemand {
+    /// At `end_s`, from each planned vehicle's `(planned departure s, entered)` and the completed trips.
+    pub fn at_end(end_s: f64, planned: impl IntoIterator<Item = (f64, bool)>, arrived: usize) -> Self {
+        let mut served = ServedDemand { arrived, ..ServedDemand::default() };
+        for (depart_s, entered) in planned {
+            if entered {
+                served.offered += 1;
+                served.departed += 1;
+            } else if depart_s <= end_s {
+                served.offered += 1;
+                served.waiting_to_enter += 1;
+                served.waiting_delay_sum_s += end_s - depart_s;
+            }
+        }
+        served
+    }
+
+    /// Completed trips over offered vehicles (`None` when none was offered).
+    pub fn served_fraction(&self) -> Option<f64> {
+        (self.offered > 0).then(|| self.arrived as f64 / self.offered as f64)
+    }
+
+    /// Mean wait of the vehicles still waiting to enter, s (`None` when none waits).
+    pub fn mean_waiting_delay_s(&self) -> Option<f64> {
+        (self.waiting_to_enter > 0).then(|| self.waiting_delay_sum_s / self.waiting_to_enter as f64)
+    }
+}
+
+impl core::ops::Add for ServedDemand {
+    type Output = ServedDemand;
+
+    /// Pools two runs (episodes of one ω, say).
+    fn add(self, other: ServedDemand) -> ServedDemand {
+        ServedDemand {
+            offered: self.offered + other.offered,
+            departed: self.departed + other.departed,
+            arrived: self.arrived + other.arrived,
+            waiting_to_enter: self.waiting_to_enter + other.waiting_to_enter,
+            waiting_delay_sum_s: self.waiting_delay_sum_s + other.waiting_delay_sum_s,
+        }
+    }
+}
+
+impl core::iter::Sum for ServedDemand {
+    fn sum<I: Iterator<Item = ServedDemand>>(iter: I) -> ServedDemand {
+        iter.fold(ServedDemand::default(), core::ops::Add::add)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn served_demand_counts_the_queue_that_never_entered() {
+        // Due by t = 100: three entered, two still queued (planned at 40 and 90 s); one planned after the end.
+        let planned = [(0.0, true), (10.0, true), (20.0, true), (40.0, false), (90.0, false), (150.0, false)];
+        let served = ServedDemand::at_end(100.0, planned, 2);
+        assert_eq!((served.offered, served.departed, served.arrived, served.waiting_to_enter), (5, 3, 2, 2));
+        assert_eq!(served.mean_waiting_delay_s(), Some((60.0 + 10.0) / 2.0));
+        assert_eq!(served.served_fraction(), Some(0.4));
+        let pooled: ServedDemand = [served, ServedDemand::at_end(5.0, [(1.0, true)], 1)].into_iter().sum();
+        assert_eq!((pooled.offered, pooled.arrived, pooled.waiting_to_enter), (6, 3, 2));
+        let idle = ServedDemand::at_end(10.0, [], 0);
+        assert_eq!((idle.served_fraction(), idle.mean_waiting_delay_s()), (None, None));
+    }
 
     #[test]
     fn speed_score_is_the_papers_piecewise_function() {

@@ -53,6 +53,8 @@ pub const MOVEMENTS: u8 = 12;
 pub const TRIPINFO_FILE: &str = "tripinfo.xml";
 /// Name of the collision output the `.sumocfg` asks for, beside it.
 pub const COLLISIONS_FILE: &str = "collisions.xml";
+/// Name of the statistic output (SUMO's end-of-run counts) the `.sumocfg` asks for, beside it.
+pub const STATISTICS_FILE: &str = "statistics.xml";
 
 /// ChaCha stream of the SUMO seed.
 const STREAM_SUMO_SEED: u64 = 1;
@@ -493,6 +495,8 @@ pub struct ScenarioFiles {
     pub tripinfo: PathBuf,
     /// Where SUMO writes collisions when run on `config`.
     pub collisions: PathBuf,
+    /// Where SUMO writes its end-of-run statistics (vehicles inserted, still waiting to enter, …).
+    pub statistics: PathBuf,
     /// SUMO's seed, written into `config`.
     pub sumo_seed: u32,
     /// Simulation end, s (the begin is 0).
@@ -668,6 +672,7 @@ pub fn write(spec: &ScenarioSpec, seed: u64, out_dir: &Path) -> Result<ScenarioF
         net,
         tripinfo: out_dir.join(TRIPINFO_FILE),
         collisions: out_dir.join(COLLISIONS_FILE),
+        statistics: out_dir.join(STATISTICS_FILE),
         sumo_seed,
         end_s: spec.duration_s(),
         vehicles,
@@ -868,6 +873,7 @@ fn config_xml(spec: &ScenarioSpec, net: &str, routes: &str, sumo_seed: u32, prov
     let _ = writeln!(w, "    <output>");
     option(w, "tripinfo-output", TRIPINFO_FILE);
     option(w, "collision-output", COLLISIONS_FILE);
+    option(w, "statistic-output", STATISTICS_FILE);
     let _ = writeln!(w, "    </output>");
     let _ = writeln!(w, "    <time>");
     option(w, "begin", "0.0");
@@ -1033,9 +1039,54 @@ pub fn read_collisions(path: &Path) -> Result<Vec<Collision>, String> {
         .collect())
 }
 
+/// SUMO's end-of-run statistics (`--statistic-output`), the counts of served demand.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SumoStatistics {
+    /// Vehicles inserted into the network.
+    pub inserted: usize,
+    /// Vehicles still in the network at the end.
+    pub running: usize,
+    /// Vehicles due to depart that SUMO could not insert yet.
+    pub waiting: usize,
+}
+
+/// Reads a statistic output.
+pub fn read_statistics(path: &Path) -> Result<SumoStatistics, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let doc = roxmltree::Document::parse(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let vehicles = doc
+        .root_element()
+        .children()
+        .find(|n| n.has_tag_name("vehicles"))
+        .ok_or_else(|| format!("{}: no <vehicles> element", path.display()))?;
+    let count = |name: &str| -> Result<usize, String> {
+        let text = vehicles.attribute(name).ok_or_else(|| format!("{}: <vehicles> without {name}", path.display()))?;
+        text.parse().map_err(|_| format!("{}: {name}={text:?} is not a count", path.display()))
+    };
+    Ok(SumoStatistics { inserted: count("inserted")?, running: count("running")?, waiting: count("waiting")? })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_statistic_output_reads_as_its_counts_and_a_bad_one_says_what_is_wrong() {
+        let dir = std::env::temp_dir().join(format!("rsu-statistics-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(STATISTICS_FILE);
+        let write =
+            |vehicles: &str| std::fs::write(&path, format!("<statistics><vehicles {vehicles}/></statistics>")).unwrap();
+        write(r#"loaded="9" inserted="7" running="2" waiting="2""#);
+        assert_eq!(read_statistics(&path).unwrap(), SumoStatistics { inserted: 7, running: 2, waiting: 2 });
+        write(r#"loaded="9" inserted="x" running="0" waiting="0""#);
+        assert!(read_statistics(&path).unwrap_err().contains("inserted=\"x\" is not a count"));
+        write(r#"loaded="9" running="0" waiting="0""#);
+        assert!(read_statistics(&path).unwrap_err().contains("without inserted"));
+        std::fs::write(&path, "<statistics/>").unwrap();
+        assert!(read_statistics(&path).unwrap_err().contains("no <vehicles> element"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn below_is_in_range_and_covers_it() {

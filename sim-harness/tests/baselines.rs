@@ -146,6 +146,7 @@ fn older_baselines_files_still_read() {
     assert_eq!(rows[0].trips, 3);
     assert_eq!((rows[0].planned, rows[0].demand_veh_h, rows[0].duration_s, rows[0].seed), (None, None, None, None));
     assert_eq!(rows[0].served(), None);
+    assert_eq!(rows[0].served, None);
 }
 
 /// Runs `sim-harness baselines --duration 60 --demand DEMAND` into a fresh folder; returns its stdout and rows.
@@ -167,10 +168,21 @@ fn baselines_command_runs_at_the_demand_asked_for() {
     let names: Vec<&str> = rows_1200.iter().map(|r| r.name.as_str()).collect();
     assert_eq!(names, ["priority", "allway_stop", "traffic_light_actuated", "fcfs", "shield_full_throttle"]);
     for (text, rows, demand) in [(&text_1200, &rows_1200, 1200.0), (&text_2400, &rows_2400, 2400.0)] {
-        assert!(text.contains(" served ") && text.contains(&format!("{demand} veh/h, 60 s, seed 3")), "{text}");
+        assert!(
+            text.contains(" served ")
+                && text.contains(" queued (wait) ")
+                && text.contains(&format!("{demand} veh/h, 60 s, seed 3")),
+            "{text}"
+        );
         for r in rows {
             assert_eq!((r.demand_veh_h, r.duration_s, r.seed), (Some(demand), Some(60.0), Some(3)), "{r:?}");
             assert!(r.planned.unwrap() >= r.trips, "{r:?}");
+            // Served demand in full, for SUMO's controllers (from its trip records, checked against its own
+            // statistics by the harness) and for the RSU's alike.
+            let served = r.served.expect("served demand recorded");
+            assert_eq!(served.arrived, r.trips, "{r:?}");
+            assert!(served.offered <= r.planned.unwrap() && served.departed <= served.offered, "{r:?}");
+            assert_eq!(served.offered, served.departed + served.waiting_to_enter, "{r:?}");
         }
         // Every baseline was offered the same vehicles.
         assert!(rows.iter().all(|r| r.planned == rows[0].planned), "{rows:?}");

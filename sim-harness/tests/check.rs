@@ -142,7 +142,7 @@ fn worse_report_than_expectations_fails() {
     let worse = d.join("worse.json");
     std::fs::write(&worse, serde_json::to_string(&report).unwrap()).unwrap();
     let (code, text) = harness(&["check", "--report", worse.to_str().unwrap(), "--metrics", metrics.to_str().unwrap()]);
-    assert_eq!(code, 1, "{text}");
+    assert_eq!(code, 3, "{text}");
     assert!(text.contains("FAILS  hypervolume ≥ metrics.json"), "{text}");
     assert!(text.contains("FAILS  collisions ≤ metrics.json"), "{text}");
     assert!(text.contains("2 regression(s)"), "{text}");
@@ -192,7 +192,7 @@ fn check_json_is_the_verdict_as_one_document() {
     let worse = d.join("worse.json");
     std::fs::write(&worse, serde_json::to_string(&report).unwrap()).unwrap();
     let (code, stdout, stderr) = harness_stdout(&["check", "--report", worse.to_str().unwrap(), "--json"]);
-    assert_eq!(code, 1, "{stderr}");
+    assert_eq!(code, 3, "{stderr}");
     let verdict: serde_json::Value = serde_json::from_str(&stdout).expect("stdout is one JSON document");
     assert_eq!(verdict["regressions"], 1, "{stdout}");
     assert!(stderr.contains("1 regression(s)"), "{stderr}");

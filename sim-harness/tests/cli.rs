@@ -34,6 +34,22 @@ fn missing_and_corrupt_models_are_named() {
 }
 
 #[test]
+fn the_exit_statuses_are_distinct_and_listed_in_the_help() {
+    let (code, help) = harness(&["--help"]);
+    assert_eq!(code, 0);
+    for line in ["0  success", "1  an error", "2  a bad command line", "3  check:", "4  select:", "ω = 1 drives"] {
+        assert!(help.contains(line), "--help lacks {line:?}: {help}");
+    }
+    assert_eq!(harness(&["run", "--no-such-flag"]).0, 2, "a bad command line");
+    assert_eq!(harness(&["run", "--omega", "1.5"]).0, 1, "a bad value the command refuses");
+    let report = concat!(env!("CARGO_MANIFEST_DIR"), "/figures/report.json");
+    assert_eq!(harness(&["select", "--report", report, "--max-co2", "0.01", "--min-speed", "1"]).0, 4);
+    // The committed report passes its guards; claims are only required when asked for.
+    assert_eq!(harness(&["check", "--report", report]).0, 0);
+    assert_eq!(harness(&["check", "--report", report, "--require-claims"]).0, 0, "every claim holds on it");
+}
+
+#[test]
 fn out_of_range_arguments_are_refused() {
     for (args, needle) in [
         (vec!["run", "--omega", "1.5"], "--omega"),

@@ -1,12 +1,14 @@
-//! The closed loop against real SUMO: what the harness measures agrees with SUMO's own tripinfo output.
+//! The closed loop against real SUMO: what the harness measures agrees with SUMO's own tripinfo and statistic
+//! outputs.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 use rsu_runtime::graph::N_MAX;
 use rsu_runtime::model::{EMBEDDED_WEIGHTS, NativeActor};
+use sim_harness::closed_loop::RunResult;
 use sim_harness::closed_loop::{Coupling, LoopConfig, run};
-use sim_harness::scenario::{ScenarioSpec, read_tripinfos};
+use sim_harness::scenario::{STATISTICS_FILE, ScenarioSpec, read_statistics, read_tripinfos};
 
 fn work_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rsu-closed-loop-{name}-{}", std::process::id()));
@@ -14,8 +16,21 @@ fn work_dir(name: &str) -> PathBuf {
     dir
 }
 
-/// CO₂ of one 0.1 s step at 10 g/s, mg.
-const ONE_STEP_AT_FULL_THROTTLE_MG: f64 = 1000.0;
+/// The loop's served demand is SUMO's: the vehicles it counts as entered and as queued to enter are the ones
+/// SUMO's statistic output counts, and its arrivals are its finished trips.
+fn assert_served_as_sumo_counts(result: &RunResult) {
+    let statistics = result.tripinfo.with_file_name(STATISTICS_FILE);
+    let sumo = read_statistics(&statistics).expect("statistic output written");
+    let served = result.served;
+    assert_eq!((served.departed, served.waiting_to_enter), (sumo.inserted, sumo.waiting), "{served:?} vs {sumo:?}");
+    assert_eq!(served.departed, result.departed);
+    assert_eq!(served.arrived, result.trips.len());
+    assert_eq!(served.offered, served.departed + served.waiting_to_enter);
+}
+
+/// CO₂ of one 0.1 s step at 30 g/s, mg: a petrol car at full throttle at the speed limit (1.5 t × 5 m/s² ×
+/// 13.9 m/s ≈ 100 kW), the most a policy that accelerates hard out of the junction makes it emit.
+const ONE_STEP_AT_FULL_THROTTLE_MG: f64 = 3000.0;
 
 #[test]
 fn closed_loop_agrees_with_sumo_tripinfo() {
@@ -58,9 +73,8 @@ fn closed_loop_agrees_with_sumo_tripinfo() {
             t.travel_time_s()
         );
         let co2 = t.co2_mg.expect("emissions device on");
-        // SUMO integrates the same per-step rates; allow 1 % and one 0.1 s step at up to 10 g/s (a petrol car
-        // at full throttle: a policy that accelerates hard out of the junction) for the insertion or arrival
-        // step that one side counts and the other does not.
+        // SUMO integrates the same per-step rates; allow 1 % and one 0.1 s step at full throttle for the
+        // insertion or arrival step that one side counts and the other does not.
         assert!(
             (trip.co2_mg - co2).abs() <= 0.01 * co2.max(1.0) + ONE_STEP_AT_FULL_THROTTLE_MG,
             "{}: CO2 {} vs SUMO {}",
@@ -71,6 +85,7 @@ fn closed_loop_agrees_with_sumo_tripinfo() {
     }
     let collided = tripinfo.iter().filter(|t| t.vaporized.contains("collision")).count();
     assert_eq!(result.collisions * 2, collided, "collision events vs vehicles SUMO removed");
+    assert_served_as_sumo_counts(&result);
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -186,6 +201,11 @@ fn a_run_in_which_no_trip_finishes_is_reported_as_stalled_with_every_vehicle_in_
     let parked = config("stall", false);
     let result = run(&parked, FullBrake).expect("closed loop runs");
     assert!(result.trips.is_empty(), "{} trips finished at full braking", result.trips.len());
+    // The queue that never entered is counted, with its wait: the arms filled and SUMO could insert no more.
+    assert_served_as_sumo_counts(&result);
+    assert!(result.served.waiting_to_enter >= 5, "{:?}", result.served);
+    assert!(result.served.mean_waiting_delay_s().is_some_and(|w| w > 10.0), "{:?}", result.served);
+    assert_eq!(result.served.served_fraction(), Some(0.0));
     let stalled_at = result.stalled_at_s.expect("a run where nobody arrives is a stall");
     assert!((STALL_AFTER_S..STALL_AFTER_S + 30.0).contains(&stalled_at), "stalled at {stalled_at} s");
     // Every vehicle in the network is in the forensics, standing, with the advice it got at that time.

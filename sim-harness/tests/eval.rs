@@ -25,6 +25,8 @@ fn tiny_config(out_dir: &Path) -> EvalConfig {
         seed: 3,
         backend: "native".into(),
         model: "embedded".into(),
+        model_source: None,
+        harness: None,
         shield: true,
         jobs: 2,
         out_dir: out_dir.to_path_buf(),
@@ -65,8 +67,16 @@ fn tiny_paper_sweep_writes_a_report_and_resumes() {
     for r in records {
         assert!(r["mean_speed_mps"].as_f64().unwrap() > 0.0);
         assert!(r["mean_petrol_co2_g_s"].as_f64().unwrap() > 0.0);
-        assert!(r["trips"].as_u64().unwrap() > 0);
+        // Served demand beside the trips: every finished trip was offered and entered. (In 30 s the emission
+        // end, which drives slowly, may not finish a trip yet.)
+        let served = &r["served"];
+        assert_eq!(served["arrived"], r["trips"]);
+        assert!(served["departed"].as_u64().unwrap() > 0, "{r}");
+        assert!(served["departed"].as_u64().unwrap() >= served["arrived"].as_u64().unwrap());
+        assert!(served["offered"].as_u64().unwrap() >= served["departed"].as_u64().unwrap());
+        assert!(r["served_fraction"].as_f64().is_some_and(|f| (0.0..=1.0).contains(&f)), "{r}");
     }
+    assert!(records.iter().all(|r| r["omega"].as_f64().unwrap() < 0.5 || r["trips"].as_u64().unwrap() > 0));
     let _: Report = serde_json::from_str(&text).expect("report.json reads back as a Report");
     assert!(!report.fronts.paper.indices.is_empty(), "empty paper front");
     assert!(!report.fronts.reference.indices.is_empty(), "empty reference front");
@@ -161,7 +171,7 @@ fn select_picks_the_fairest_qualifying_pareto_policy() {
 
     // Nothing qualifies: exit 2, closest misses named.
     let out = select(&report, "1.0", "13.0");
-    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(out.status.code(), Some(4));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("no Pareto policy"), "{stderr}");
     assert!(stderr.contains("closest misses") && stderr.contains("CO2") && stderr.contains("speed"), "{stderr}");
@@ -196,7 +206,7 @@ fn select_json(report: &Path, max_co2: &str, min_speed: &str) -> (Option<i32>, s
 }
 
 /// `select --json`: the same choice as the text output, and on no choice `selected: null`, the closest misses
-/// and the same exit status 2.
+/// and the same exit status 4.
 #[test]
 fn select_json_gives_the_choice_or_the_closest_misses() {
     let dir = temp_dir("select-json");
@@ -211,7 +221,7 @@ fn select_json_gives_the_choice_or_the_closest_misses() {
     assert_eq!(chosen["closest"], serde_json::json!([]));
 
     let (code, none) = select_json(&report, "1.0", "13.0");
-    assert_eq!(code, Some(2), "{none}");
+    assert_eq!(code, Some(4), "{none}");
     assert!(none["selected"].is_null() && none["qualified"] == 0, "{none}");
     let closest = none["closest"].as_array().unwrap();
     assert_eq!(closest.len(), 3);

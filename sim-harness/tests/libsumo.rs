@@ -107,6 +107,8 @@ fn eval_on_libsumo_reports_what_eval_on_traci_does() {
         seed: 4,
         backend: "native".into(),
         model: "embedded".into(),
+        model_source: None,
+        harness: None,
         shield: false,
         // Two jobs asked for: libsumo runs them one at a time instead of failing on the second SUMO.
         jobs: 2,

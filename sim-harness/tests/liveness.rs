@@ -110,5 +110,20 @@ fn run_json_counts_the_fallback_and_says_which_adversary_ran() {
     assert_eq!(off["trips"], 0, "always braking, nobody arrives without the fallback");
     assert_eq!(flip["adversary"], "omega-flip");
     assert_eq!(flip["collisions"], 0);
+    // The run's settings, enough to rebuild its command: the model by path and digest, what the model is, the
+    // scenario, demand, seed, duration, ω, the guards, backend, coupling and harness.
+    let config = &flip["config"];
+    assert!(config["model"].as_str().unwrap().contains("pareto.onnx (sha256 "), "{config}");
+    assert!(config["model_source"].as_str().unwrap().starts_with("train:paper:"), "{config}");
+    assert_eq!((config["scenario"].as_str(), config["seed"].as_u64()), (Some("paper"), Some(11)), "{config}");
+    assert_eq!((config["duration_s"].as_f64(), config["demand_veh_h"].as_f64()), (Some(60.0), Some(1200.0)));
+    assert!((config["omega"].as_f64().unwrap() - 0.7).abs() < 1e-6 && config["adversary"] == "omega-flip");
+    assert_eq!((config["shield"].as_bool(), config["liveness"].as_bool()), (Some(true), Some(true)));
+    assert_eq!((config["backend"].as_str(), config["coupling"].as_str()), (Some("native"), Some("traci")));
+    assert!(config["harness"].as_str().unwrap().starts_with("sim-harness "), "{config}");
+    assert_eq!(off["config"]["liveness"], false);
+    // An always-braking junction without the fallback leaves its queue waiting to enter, counted as such.
+    assert!(off["served"]["waiting_to_enter"].as_u64().unwrap() > 0, "{off}");
+    assert!(off["mean_waiting_delay_s"].as_f64().unwrap() > 0.0, "{off}");
     let _ = std::fs::remove_dir_all(&dir);
 }

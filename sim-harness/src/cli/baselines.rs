@@ -53,11 +53,13 @@ pub fn run(args: Args) -> Result<(), String> {
     let f = |v: Option<f64>| v.map_or_else(|| "n/a".to_string(), |v| format!("{v:.2}"));
     println!("paper scenario, {demand} veh/h, {duration} s, seed {seed}");
     println!(
-        "{:<24} {:>7} {:>6} {:>7} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
+        "{:<24} {:>7} {:>8} {:>6} {:>7} {:>14} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
         "baseline",
         "planned",
+        "departed",
         "trips",
         "served",
+        "queued (wait)",
         "mean TT",
         "p95 TT",
         "CO2/petrol",
@@ -68,11 +70,19 @@ pub fn run(args: Args) -> Result<(), String> {
     );
     for r in &rows {
         println!(
-            "{:<24} {:>7} {:>6} {:>7} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
+            "{:<24} {:>7} {:>8} {:>6} {:>7} {:>14} {:>9} {:>9} {:>12} {:>11} {:>9} {:>8} {:>10}",
             r.name,
             r.planned.map_or_else(|| "n/a".to_string(), |p| p.to_string()),
+            r.served.map_or_else(|| "n/a".to_string(), |s| s.departed.to_string()),
             r.trips,
             r.served().map_or_else(|| "n/a".to_string(), |s| format!("{:.1}%", 100.0 * s)),
+            r.served.map_or_else(
+                || "n/a".to_string(),
+                |s| match s.mean_waiting_delay_s() {
+                    Some(wait) => format!("{} ({wait:.0} s)", s.waiting_to_enter),
+                    None => "0".to_string(),
+                }
+            ),
             f(r.mean_travel_time_s),
             f(r.p95_travel_time_s),
             f(r.co2_per_petrol_trip_g),

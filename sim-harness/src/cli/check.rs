@@ -2,6 +2,8 @@
 
 use std::path::PathBuf;
 
+use super::Failure;
+
 // The subcommand's about text is the doc comment of its `Command` variant.
 #[derive(clap::Args)]
 pub struct Args {
@@ -19,10 +21,13 @@ pub struct Args {
     /// the exit status is the same.
     #[arg(long)]
     json: bool,
+    /// Exit 3 when any claim fails (the paper's, the reference's numbers), not only a regression guard.
+    #[arg(long)]
+    require_claims: bool,
 }
 
-pub fn run(args: Args) -> Result<(), String> {
-    let Args { report, metrics, write_metrics, json } = args;
+pub fn run(args: Args) -> Result<(), Failure> {
+    let Args { report, metrics, write_metrics, json, require_claims } = args;
     let metrics = match write_metrics {
         Some(path) => {
             let (report_value, _) = sim_harness::check::load(&report, &path)?;
@@ -49,7 +54,11 @@ pub fn run(args: Args) -> Result<(), String> {
     }
     let regressions = verdict.regressions;
     if regressions > 0 {
-        return Err(format!("{regressions} regression(s) against {}", metrics.display()));
+        return Err(Failure::Regression(format!("{regressions} regression(s) against {}", metrics.display())));
+    }
+    let failing = verdict.claims.iter().filter(|c| !c.holds).count();
+    if require_claims && failing > 0 {
+        return Err(Failure::Regression(format!("{failing} claim(s) fail (--require-claims)")));
     }
     Ok(())
 }

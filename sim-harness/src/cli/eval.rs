@@ -4,9 +4,10 @@ use std::path::PathBuf;
 
 use sim_harness::closed_loop;
 use sim_harness::eval::{self, EvalConfig};
+use sim_harness::metrics::ServedDemand;
 
 use super::args::{ScenarioName, SimArgs, fmt_opt};
-use super::policy::{load_policy, model_label};
+use super::policy::{load_policy, model_label, model_source};
 
 // The subcommand's about text is the doc comment of its `Command` variant.
 #[derive(clap::Args)]
@@ -68,6 +69,8 @@ pub fn run(args: Args) -> Result<(), String> {
         seed: sim.seed.seed,
         backend: sim.backend.backend.label().to_string(),
         model: model_label(&sim.model.model)?,
+        model_source: model_source(&sim.model.model)?,
+        harness: Some(sim_harness::harness_version()),
         shield: sim.shield(),
         jobs,
         out_dir: out.clone(),
@@ -84,6 +87,7 @@ pub fn run(args: Args) -> Result<(), String> {
         let summary = eval::EvalSummary::new(&report, &out.join("report.json"));
         println!("{}", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?);
         warn_stalled(&report);
+        warn_unserved(&report);
     } else {
         print_eval_summary(&report, &out);
     }
@@ -108,18 +112,47 @@ fn print_eval_summary(report: &eval::Report, out: &std::path::Path) {
         let r = &report.records[i];
         let cluster = report.clusters.labels.get(rank).and_then(|&l| report.clusters.names.get(l));
         println!(
-            "  ω {:.3}: speed {}, petrol CO2 {}, Δ_F {}, {} collisions [{}]",
+            "  ω {:.3}: speed {}, petrol CO2 {}, Δ_F {}, {} collisions, {} [{}]",
             r.omega,
             fmt_opt(r.mean_speed_mps, "m/s"),
             fmt_opt(r.mean_petrol_co2_g_s, "g/s"),
             fmt_opt(r.fairness_gap_s, "s"),
             r.collisions,
+            served_text(&r.served),
             cluster.map_or("", String::as_str)
         );
     }
     warn_stalled(report);
+    warn_unserved(report);
     println!("wrote {}", out.join("report.json").display());
 }
+
+/// "207/212 served" and, where vehicles are still queued to enter, how many and how long they have waited.
+pub(crate) fn served_text(served: &ServedDemand) -> String {
+    let mut text = format!("{}/{} served", served.arrived, served.offered);
+    if let Some(wait) = served.mean_waiting_delay_s() {
+        text += &format!(", {} queued to enter (mean wait {wait:.0} s)", served.waiting_to_enter);
+    }
+    text
+}
+
+/// Warns on stderr of every ω that left vehicles queued to enter for longer than [`QUEUED_WARNING_S`] on
+/// average: their trips are missing from the travel times, which then flatter the policy.
+fn warn_unserved(report: &eval::Report) {
+    for r in report.records.iter() {
+        if let Some(wait) = r.served.mean_waiting_delay_s().filter(|&w| w >= QUEUED_WARNING_S) {
+            eprintln!(
+                "sim-harness: warning: ω {:.3}: {} of {} offered vehicles never entered (mean wait {wait:.0} s at the \
+                 end); the travel times count only the {} finished trips",
+                r.omega, r.served.waiting_to_enter, r.served.offered, r.served.arrived
+            );
+        }
+    }
+}
+
+/// A mean wait to enter at the end of a run above which `eval` warns, s: a vehicle planned in the last step or
+/// two is queued for an instant in any run; one waiting this long is held back by the traffic.
+const QUEUED_WARNING_S: f64 = 5.0;
 
 /// Warns on stderr of every ω with stalled episodes.
 fn warn_stalled(report: &eval::Report) {

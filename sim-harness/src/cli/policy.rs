@@ -33,6 +33,13 @@ pub fn model_label(model: &Path) -> Result<String, String> {
     Ok(format!("{} (sha256 {hex}…)", model.display()))
 }
 
+/// The model's `rsu.source` metadata (what it is: `seeded-init`, `train:<scenario>:seed<S>:step<N>`, …), for
+/// the outputs to record; `None` without the key.
+pub fn model_source(model: &Path) -> Result<Option<String>, String> {
+    let file = rsu_runtime::onnx::OnnxFile::read(model).map_err(|e| format!("{}: {e}", model.display()))?;
+    Ok(file.metadata.get("rsu.source").cloned())
+}
+
 /// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name; says on
 /// stderr when the model is untrained or was trained on another scenario than `scenario` (when one runs).
 pub fn load_policy(model: &Path, backend: Backend, scenario: Option<ScenarioName>) -> Result<LoadedPolicy, String> {

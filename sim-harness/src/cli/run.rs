@@ -8,7 +8,7 @@ use sim_harness::closed_loop::{self, LoopConfig};
 use sim_harness::table::{csv, write_output};
 
 use super::args::{OnOff, ScenarioName, SimArgs, fmt_opt};
-use super::policy::{AnyPolicy, load_policy};
+use super::policy::{AnyPolicy, load_policy, model_label, model_source};
 
 // The subcommand's about text is the doc comment of its `Command` variant.
 #[derive(clap::Args)]
@@ -95,7 +95,23 @@ pub fn run(args: Args) -> Result<(), String> {
     let result = closed_loop::run(&config, instance)
         .map_err(|e| format!("run at ω {omega} (seed {}, {} veh/h): {e}", sim.seed.seed, sim.demand))?;
     let demand = (sim.scenario == ScenarioName::Paper).then_some(sim.demand);
-    write_run(&out, &result, demand, adversary.map(AdversaryArg::name))?;
+    // What the run was, so that its command can be rebuilt from run.json alone.
+    let settings = serde_json::json!({
+        "model": model_label(&sim.model.model)?,
+        "model_source": model_source(&sim.model.model)?,
+        "adversary": adversary.map(AdversaryArg::name),
+        "scenario": sim.scenario.name(),
+        "demand_veh_h": demand,
+        "seed": sim.seed.seed,
+        "duration_s": config.spec.duration_s(),
+        "omega": omega,
+        "shield": config.shield,
+        "liveness": config.liveness,
+        "backend": sim.backend.backend.label(),
+        "coupling": config.coupling,
+        "harness": sim_harness::harness_version(),
+    });
+    write_run(&out, &result, demand, adversary.map(AdversaryArg::name), settings)?;
     if let Some(t) = result.stalled_at_s {
         eprintln!(
             "sim-harness: warning: the run stalled at t = {t:.1} s: no trip finished for {} s with {} vehicles \
@@ -106,13 +122,17 @@ pub fn run(args: Args) -> Result<(), String> {
         );
     }
     println!(
-        "{} steps in {:.1} s ({:.0} steps/s); {} planned, {} departed, {} trips, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions, {} liveness fallbacks; wrote {}",
+        "{} steps in {:.1} s ({:.0} steps/s); {} planned, {} departed, {} trips{}, mean travel time {}, CO2 per petrol trip {}, Δ_F {}, {} collisions, {} liveness fallbacks; wrote {}",
         result.steps,
         result.wall_s,
         result.steps as f64 / result.wall_s.max(1e-9),
         result.planned,
         result.departed,
         result.trips.len(),
+        result.served.mean_waiting_delay_s().map_or_else(String::new, |wait| format!(
+            ", {} queued to enter (mean wait {wait:.0} s)",
+            result.served.waiting_to_enter
+        )),
         fmt_opt(result.mean_travel_time_s(), "s"),
         fmt_opt(result.co2_per_petrol_trip_g(), "g"),
         fmt_opt(result.fairness_gap_s(), "s"),
@@ -132,9 +152,11 @@ fn write_run(
     r: &closed_loop::RunResult,
     demand_veh_h: Option<f64>,
     adversary: Option<&str>,
+    settings: serde_json::Value,
 ) -> Result<(), String> {
     std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let summary = serde_json::json!({
+        "config": settings,
         "omega": r.omega,
         "demand_veh_h": demand_veh_h,
         "shield": r.shield,
@@ -146,6 +168,9 @@ fn write_run(
         "planned": r.planned,
         "departed": r.departed,
         "trips": r.trips.len(),
+        "served": r.served,
+        "served_fraction": r.served.served_fraction(),
+        "mean_waiting_delay_s": r.served.mean_waiting_delay_s(),
         "mean_travel_time_s": r.mean_travel_time_s(),
         "co2_per_petrol_trip_g": r.co2_per_petrol_trip_g(),
         "fairness_gap_s": r.fairness_gap_s(),

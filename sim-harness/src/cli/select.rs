@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use sim_harness::eval;
 
+use super::Failure;
 use super::args::fmt_opt;
 
 // The subcommand's about text is the doc comment of its `Command` variant.
@@ -19,22 +20,19 @@ pub struct Args {
     #[arg(long)]
     min_speed: f64,
     /// Print the outcome as one JSON document on stdout (`sim_harness::eval::SelectSummary`; `selected` is
-    /// null when none qualifies) instead of text; the exit status is the same.
+    /// null when none qualifies) instead of text; the exit status is the same (4 when none qualifies).
     #[arg(long)]
     json: bool,
 }
 
-pub fn run(args: Args) -> Result<(), String> {
+pub fn run(args: Args) -> Result<(), Failure> {
     let Args { report, max_co2, min_speed, json } = args;
     let pareto = eval::read_pareto_records(&report)?;
     let outcome = eval::select(&pareto, max_co2, min_speed);
     if json {
         let summary = eval::SelectSummary::new(&pareto, max_co2, min_speed, &outcome);
         println!("{}", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?);
-        if outcome.is_err() {
-            std::process::exit(2);
-        }
-        return Ok(());
+        return outcome.map(|_| ()).map_err(|_| Failure::NothingQualifies);
     }
     match outcome {
         Ok(selection) => {
@@ -67,7 +65,7 @@ pub fn run(args: Args) -> Result<(), String> {
             for (r, why) in &none.closest {
                 eprintln!("  ω = {:.4}: {why}", r.omega);
             }
-            std::process::exit(2);
+            return Err(Failure::NothingQualifies);
         }
     }
     Ok(())
