@@ -158,6 +158,11 @@ def summarise_demand(args: argparse.Namespace, demand: float) -> dict[str, Any]:
     def of(records: list[dict[str, Any]], key: str) -> dict[str, Any] | None:
         return interval([r[key] for r in records])
 
+    def offered(records: list[dict[str, Any]]) -> dict[str, Any] | None:
+        """The vehicles offered to the policy (reports of harnesses that do not count them: None)."""
+        counts = [r.get("served", {}).get("offered") for r in records]
+        return None if any(c is None for c in counts) else interval([float(c) for c in counts])
+
     return {
         "demand_veh_h": demand,
         "seeds": list(args.seeds),
@@ -166,12 +171,14 @@ def summarise_demand(args: argparse.Namespace, demand: float) -> dict[str, Any]:
             "mean_travel_time_s": of(performance, "mean_travel_time_s"),
             "mean_speed_mps": of(performance, "mean_speed_mps"),
             "trips": of(performance, "trips"),
+            "offered": offered(performance),
         },
         "emission_end": {
             "omega": emission[0]["omega"],
             "co2_per_petrol_trip_g": of(emission, "co2_per_petrol_trip_g"),
             "mean_petrol_co2_g_s": of(emission, "mean_petrol_co2_g_s"),
             "trips": of(emission, "trips"),
+            "offered": offered(emission),
         },
         "baselines": comparisons,
         "per_omega": per_omega,
@@ -229,16 +236,20 @@ def markdown(summaries: list[dict[str, Any]]) -> str:
         hw = i["half_width"]
         return f"{i['mean']:.{digits}f}" + (f" ± {hw:.{digits}f}" if hw is not None else "")
 
+    def served(end: dict[str, Any]) -> str:
+        offered = end.get("offered")
+        return fmt(end["trips"], 0) + ("" if offered is None else f" / {fmt(offered, 0)}")
+
     lines = []
     for s in summaries:
         p, e = s["performance_end"], s["emission_end"]
         lines += [f"### {s['demand_veh_h']:g} veh/h (seeds {', '.join(map(str, s['seeds']))})", "",
-                  "| controller | mean travel time (s) | CO₂ per petrol trip (g) | trips / planned | collisions |",
+                  "| controller | mean travel time (s) | CO₂ per petrol trip (g) | trips / offered | collisions |",
                   "|---|---:|---:|---:|---:|",
                   f"| policy, performance end (ω = {p['omega']:g}) | **{fmt(p['mean_travel_time_s'])}** | | "
-                  f"{fmt(p['trips'], 0)} | {s['collisions_shield_on']} (shield on, all ω) |",
+                  f"{served(p)} | {s['collisions_shield_on']} (shield on, all ω) |",
                   f"| policy, emission end (ω = {e['omega']:g}) | | **{fmt(e['co2_per_petrol_trip_g'])}** | "
-                  f"{fmt(e['trips'], 0)} | |"]
+                  f"{served(e)} | |"]
         for b in s["baselines"]:
             lines.append(f"| {b['baseline']} | {fmt(b['mean_travel_time_s'])} | {fmt(b['co2_per_petrol_trip_g'])} | "
                          f"{fmt(b['trips'], 0)} / {fmt(b['planned'], 0)} | {b['collisions']} |")
