@@ -8,10 +8,11 @@ cd "$(dirname "$0")/.."
 
 # The disk is shared with other machines and its free space varies (seen: 287 MB to 80 GB); a clean run
 # of this script writes about 12 GB (venv 6 GB, target/debug 3.5 GB, the ARM, firmware and fuzz builds).
-# Say what there is, so a "no space left" failure explains itself; CI builds each crate once, so it skips
-# incremental state.
+# Say what there is, so a "no space left" failure explains itself. CI builds each crate once, so it skips
+# incremental state, and its debug builds keep line tables only (backtraces still name file and line): full
+# debuginfo makes every test binary several times larger, and linking them is a large part of the build.
 echo "== disk: $(df -h --output=avail . | tail -1 | tr -d ' ') free in $(df --output=target . | tail -1)"
-if [ "${CI:-}" = true ]; then export CARGO_INCREMENTAL=0; fi
+if [ "${CI:-}" = true ]; then export CARGO_INCREMENTAL=0 CARGO_PROFILE_DEV_DEBUG=line-tables-only; fi
 # stage NAME CMD...: runs CMD under a "== NAME" header and records its wall time; the table of every stage's
 # time is printed at the end, on failure too, so a slow or failing stage names itself.
 timings=()
