@@ -825,7 +825,7 @@ pub fn write_report(out: &Path, report: &Report) -> Result<(), String> {
 pub struct Selection {
     /// The record.
     pub record: SelectRecord,
-    /// Pareto policies that met both limits.
+    /// Pareto policies that met every limit.
     pub qualified: usize,
     /// Pareto policies considered.
     pub considered: usize,
@@ -847,9 +847,79 @@ pub struct SelectRecord {
     /// Mean travel time, s.
     #[serde(default)]
     pub mean_travel_time_s: Option<f64>,
+    /// Mean CO₂ per petrol trip, g.
+    #[serde(default)]
+    pub co2_per_petrol_trip_g: Option<f64>,
     /// Collisions.
     #[serde(default)]
     pub collisions: usize,
+}
+
+/// The operator's limits for [`select`]: an emission cap and a speed floor, each in the paper's rate terms or
+/// per trip (a slow policy lowers the CO₂ rate while emitting more per trip). Every limit given must hold.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Limits {
+    /// Largest mean petrol CO₂ rate, g/s.
+    pub max_co2_g_s: Option<f64>,
+    /// Largest mean CO₂ per petrol trip, g.
+    pub max_co2_per_trip_g: Option<f64>,
+    /// Smallest mean speed, m/s.
+    pub min_speed_mps: Option<f64>,
+    /// Largest mean travel time, s.
+    pub max_travel_time_s: Option<f64>,
+}
+
+impl Limits {
+    /// The paper's pair: a CO₂ rate cap and a speed floor.
+    pub fn rates(max_co2_g_s: f64, min_speed_mps: f64) -> Self {
+        Limits { max_co2_g_s: Some(max_co2_g_s), min_speed_mps: Some(min_speed_mps), ..Limits::default() }
+    }
+
+    /// What `record` misses of these limits (empty: it qualifies), and how far it is from meeting them (relative
+    /// excess summed over the limits; infinite where a figure is missing).
+    fn misses(&self, record: &SelectRecord) -> (f64, Vec<String>) {
+        let mut why = Vec::new();
+        let mut distance = 0.0;
+        let mut bound = |limit: Option<f64>, value: Option<f64>, at_most: bool, name: &str, unit: &str| {
+            let Some(limit) = limit else { return };
+            match value {
+                Some(v) if (at_most && v <= limit) || (!at_most && v >= limit) => {}
+                Some(v) => {
+                    distance += (v - limit).abs() / limit.abs().max(1e-9);
+                    let op = if at_most { ">" } else { "<" };
+                    why.push(format!("{name} {v:.4} {unit} {op} {limit} {unit}"));
+                }
+                None => {
+                    distance += f64::INFINITY;
+                    why.push(format!("no {name} measured"));
+                }
+            }
+        };
+        bound(self.max_co2_g_s, record.mean_petrol_co2_g_s, true, "CO2", "g/s");
+        bound(self.max_co2_per_trip_g, record.co2_per_petrol_trip_g, true, "CO2 per petrol trip", "g");
+        bound(self.min_speed_mps, record.mean_speed_mps, false, "speed", "m/s");
+        bound(self.max_travel_time_s, record.mean_travel_time_s, true, "travel time", "s");
+        if record.fairness_gap_s.is_none() {
+            why.push("no Δ_F (needs a petrol and an electric trip)".into());
+            distance += 1e6;
+        }
+        (distance, why)
+    }
+
+    /// The limits as the text output states them, e.g. `mean petrol CO2 <= 3 g/s and mean speed >= 11 m/s`.
+    pub fn describe(&self) -> String {
+        let mut parts = Vec::new();
+        let mut add = |limit: Option<f64>, name: &str, unit: &str| {
+            if let Some(limit) = limit {
+                parts.push(format!("{name} {limit} {unit}"));
+            }
+        };
+        add(self.max_co2_g_s, "mean petrol CO2 <=", "g/s");
+        add(self.max_co2_per_trip_g, "CO2 per petrol trip <=", "g");
+        add(self.min_speed_mps, "mean speed >=", "m/s");
+        add(self.max_travel_time_s, "mean travel time <=", "s");
+        parts.join(" and ")
+    }
 }
 
 #[derive(Deserialize)]
@@ -901,40 +971,11 @@ pub fn read_pareto_records(path: &Path) -> Result<Vec<SelectRecord>, String> {
         .collect()
 }
 
-/// The paper's rule: among `pareto` with mean petrol CO₂ ≤ `max_co2_g_s` and mean speed ≥ `min_speed_mps`, the
-/// one with the smallest |Δ_F| (ties: the lower ω). A policy without Δ_F does not qualify.
-pub fn select(pareto: &[SelectRecord], max_co2_g_s: f64, min_speed_mps: f64) -> Result<Selection, NoneQualifies> {
-    let misses = |r: &SelectRecord| -> (f64, Vec<String>) {
-        let mut why = Vec::new();
-        let mut distance = 0.0;
-        match r.mean_petrol_co2_g_s {
-            Some(c) if c <= max_co2_g_s => {}
-            Some(c) => {
-                distance += (c - max_co2_g_s) / max_co2_g_s.abs().max(1e-9);
-                why.push(format!("CO2 {c:.4} g/s > {max_co2_g_s} g/s"));
-            }
-            None => {
-                distance += f64::INFINITY;
-                why.push("no CO2 measured".into());
-            }
-        }
-        match r.mean_speed_mps {
-            Some(v) if v >= min_speed_mps => {}
-            Some(v) => {
-                distance += (min_speed_mps - v) / min_speed_mps.abs().max(1e-9);
-                why.push(format!("speed {v:.4} m/s < {min_speed_mps} m/s"));
-            }
-            None => {
-                distance += f64::INFINITY;
-                why.push("no speed measured".into());
-            }
-        }
-        if r.fairness_gap_s.is_none() {
-            why.push("no Δ_F (needs a petrol and an electric trip)".into());
-            distance += 1e6;
-        }
-        (distance, why)
-    };
+/// The paper's rule: among `pareto` within `limits` (the paper's: mean petrol CO₂ rate ≤ a cap, mean speed ≥ a
+/// floor; or per trip), the one with the smallest |Δ_F| (ties: the lower ω). A policy without Δ_F does not
+/// qualify.
+pub fn select(pareto: &[SelectRecord], limits: &Limits) -> Result<Selection, NoneQualifies> {
+    let misses = |r: &SelectRecord| limits.misses(r);
     let mut qualified: Vec<&SelectRecord> = pareto.iter().filter(|r| misses(r).1.is_empty()).collect();
     qualified.sort_by(|a, b| {
         let (fa, fb) =
@@ -961,13 +1002,12 @@ pub fn select(pareto: &[SelectRecord], max_co2_g_s: f64, min_speed_mps: f64) -> 
 /// and `closest` then lists the nearest misses).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct SelectSummary {
-    /// The CO₂ limit, g/s.
-    pub max_co2_g_s: f64,
-    /// The speed limit, m/s.
-    pub min_speed_mps: f64,
+    /// The limits (`null` where not given).
+    #[serde(flatten)]
+    pub limits: Limits,
     /// Pareto policies considered.
     pub considered: usize,
-    /// Of them, those that met both limits.
+    /// Of them, those that met every limit.
     pub qualified: usize,
     /// The policy picked.
     pub selected: Option<SelectRecord>,
@@ -985,13 +1025,8 @@ pub struct Miss {
 }
 
 impl SelectSummary {
-    /// The summary of `select(pareto, max_co2_g_s, min_speed_mps)`'s `outcome`.
-    pub fn new(
-        pareto: &[SelectRecord],
-        max_co2_g_s: f64,
-        min_speed_mps: f64,
-        outcome: &Result<Selection, NoneQualifies>,
-    ) -> Self {
+    /// The summary of `select(pareto, limits)`'s `outcome`.
+    pub fn new(pareto: &[SelectRecord], limits: &Limits, outcome: &Result<Selection, NoneQualifies>) -> Self {
         let (qualified, selected, closest) = match outcome {
             Ok(s) => (s.qualified, Some(s.record.clone()), Vec::new()),
             Err(none) => (
@@ -1000,7 +1035,7 @@ impl SelectSummary {
                 none.closest.iter().map(|(record, why)| Miss { record: record.clone(), why: why.clone() }).collect(),
             ),
         };
-        SelectSummary { max_co2_g_s, min_speed_mps, considered: pareto.len(), qualified, selected, closest }
+        SelectSummary { limits: *limits, considered: pareto.len(), qualified, selected, closest }
     }
 }
 

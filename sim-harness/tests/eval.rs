@@ -118,10 +118,12 @@ fn tiny_paper_sweep_writes_a_report_and_resumes() {
 
 fn write_report(dir: &Path) -> PathBuf {
     // Four ω; the paper front holds records 3, 2, 1 (record 0 is dominated).
+    // Per trip, the faster ω are also the cleaner here: 50, 40, 30, 20 g and 35, 30, 25, 20 s.
     let record = |index: usize, omega: f64, speed: f64, co2: f64, gap: Option<f64>| {
         serde_json::json!({
             "index": index, "omega": omega, "mean_speed_mps": speed, "mean_petrol_co2_g_s": co2,
-            "fairness_gap_s": gap, "mean_travel_time_s": 20.0, "collisions": 0
+            "fairness_gap_s": gap, "mean_travel_time_s": 35.0 - 5.0 * index as f64,
+            "co2_per_petrol_trip_g": 50.0 - 10.0 * index as f64, "collisions": 0
         })
     };
     let report = serde_json::json!({
@@ -140,10 +142,14 @@ fn write_report(dir: &Path) -> PathBuf {
 }
 
 fn select(report: &Path, max_co2: &str, min_speed: &str) -> std::process::Output {
+    select_args(report, &["--max-co2", max_co2, "--min-speed", min_speed])
+}
+
+fn select_args(report: &Path, args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_sim-harness"))
         .args(["select", "--report"])
         .arg(report)
-        .args(["--max-co2", max_co2, "--min-speed", min_speed])
+        .args(args)
         .output()
         .expect("sim-harness runs")
 }
@@ -167,16 +173,36 @@ fn select_picks_the_fairest_qualifying_pareto_policy() {
 
     // The library agrees.
     let pareto = eval::read_pareto_records(&report).unwrap();
-    assert_eq!(eval::select(&pareto, 3.0, 8.5).unwrap().record.index, 2);
+    assert_eq!(eval::select(&pareto, &eval::Limits::rates(3.0, 8.5)).unwrap().record.index, 2);
 
-    // Nothing qualifies: exit 2, closest misses named.
+    // Nothing qualifies: exit 4, closest misses named.
     let out = select(&report, "1.0", "13.0");
     assert_eq!(out.status.code(), Some(4));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("no Pareto policy"), "{stderr}");
     assert!(stderr.contains("closest misses") && stderr.contains("CO2") && stderr.contains("speed"), "{stderr}");
-    let none = eval::select(&pareto, 1.0, 13.0).unwrap_err();
+    let none = eval::select(&pareto, &eval::Limits::rates(1.0, 13.0)).unwrap_err();
     assert_eq!(none.closest.len(), 3);
+
+    // Caps per trip instead of rates: records 1-3 emit 40, 30 and 20 g per petrol trip and take 30, 25 and 20 s.
+    let out = Command::new(env!("CARGO_BIN_EXE_sim-harness"))
+        .args(["select", "--report"])
+        .arg(&report)
+        .args(["--max-co2-per-trip", "35", "--max-travel-time", "26"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("selected ω = 1.0000") && stdout.contains("20.00 g CO2 per petrol trip"), "{stdout}");
+    assert!(stdout.contains("CO2 per petrol trip <= 35 g and mean travel time <= 26 s"), "{stdout}");
+    let limits = eval::Limits { max_co2_per_trip_g: Some(25.0), max_travel_time_s: Some(26.0), ..Default::default() };
+    assert_eq!(eval::select(&pareto, &limits).unwrap().record.index, 3);
+    let tight = eval::Limits { max_co2_per_trip_g: Some(10.0), min_speed_mps: Some(8.5), ..Default::default() };
+    let none = eval::select(&pareto, &tight).unwrap_err();
+    assert!(none.closest.iter().all(|(_, why)| why.contains("CO2 per petrol trip")), "{:?}", none.closest);
+    // A limit of each kind is needed.
+    let out = select_args(&report, &["--max-co2", "3"]);
+    assert_eq!(out.status.code(), Some(2), "no speed or travel-time limit");
 
     // Missing or bad report: exit 1 with a clear message.
     let out = select(&dir.join("missing.json"), "3", "8");

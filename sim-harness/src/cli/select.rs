@@ -13,12 +13,18 @@ pub struct Args {
     /// `report.json` written by `eval`.
     #[arg(long)]
     report: PathBuf,
-    /// Largest mean petrol CO₂ rate, g/s.
-    #[arg(long)]
-    max_co2: f64,
-    /// Smallest mean speed, m/s.
-    #[arg(long)]
-    min_speed: f64,
+    /// Largest mean petrol CO₂ rate, g/s (the paper's emission axis).
+    #[arg(long, required_unless_present = "max_co2_per_trip")]
+    max_co2: Option<f64>,
+    /// Largest mean CO₂ per petrol trip, g (a slow policy lowers the rate and emits more per trip).
+    #[arg(long, value_name = "G")]
+    max_co2_per_trip: Option<f64>,
+    /// Smallest mean speed, m/s (the paper's efficiency axis).
+    #[arg(long, required_unless_present = "max_travel_time")]
+    min_speed: Option<f64>,
+    /// Largest mean travel time, s.
+    #[arg(long, value_name = "S")]
+    max_travel_time: Option<f64>,
     /// Print the outcome as one JSON document on stdout (`sim_harness::eval::SelectSummary`; `selected` is
     /// null when none qualifies) instead of text; the exit status is the same (4 when none qualifies).
     #[arg(long)]
@@ -26,19 +32,37 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<(), Failure> {
-    let Args { report, max_co2, min_speed, json } = args;
+    let Args { report, max_co2, max_co2_per_trip, min_speed, max_travel_time, json } = args;
+    let limits = eval::Limits {
+        max_co2_g_s: max_co2,
+        max_co2_per_trip_g: max_co2_per_trip,
+        min_speed_mps: min_speed,
+        max_travel_time_s: max_travel_time,
+    };
+    for (flag, value) in [
+        ("--max-co2", max_co2),
+        ("--max-co2-per-trip", max_co2_per_trip),
+        ("--min-speed", min_speed),
+        ("--max-travel-time", max_travel_time),
+    ] {
+        if let Some(v) = value.filter(|v| !v.is_finite()) {
+            return Err(Failure::Error(format!("{flag} must be a finite number, got {v}")));
+        }
+    }
     let pareto = eval::read_pareto_records(&report)?;
-    let outcome = eval::select(&pareto, max_co2, min_speed);
+    let outcome = eval::select(&pareto, &limits);
     if json {
-        let summary = eval::SelectSummary::new(&pareto, max_co2, min_speed, &outcome);
+        let summary = eval::SelectSummary::new(&pareto, &limits, &outcome);
         println!("{}", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?);
         return outcome.map(|_| ()).map_err(|_| Failure::NothingQualifies);
     }
     match outcome {
         Ok(selection) => {
             let r = &selection.record;
+            let per_trip =
+                r.co2_per_petrol_trip_g.map_or_else(String::new, |g| format!(", {g:.2} g CO2 per petrol trip"));
             println!(
-                "selected ω = {:.4}: mean speed {}, mean petrol CO2 {}, Δ_F {}, mean travel time {}, {} collisions",
+                "selected ω = {:.4}: mean speed {}, mean petrol CO2 {}, Δ_F {}, mean travel time {}{per_trip}, {} collisions",
                 r.omega,
                 fmt_opt(r.mean_speed_mps, "m/s"),
                 fmt_opt(r.mean_petrol_co2_g_s, "g/s"),
@@ -47,16 +71,14 @@ pub fn run(args: Args) -> Result<(), Failure> {
                 r.collisions
             );
             println!(
-                "why: of {} Pareto policies, {} have mean petrol CO2 <= {max_co2} g/s and mean speed >= {min_speed} m/s; \
-                 this one has the smallest |Δ_F| among them",
-                selection.considered, selection.qualified
+                "why: of {} Pareto policies, {} have {}; this one has the smallest |Δ_F| among them",
+                selection.considered,
+                selection.qualified,
+                limits.describe()
             );
         }
         Err(none) => {
-            eprintln!(
-                "no Pareto policy of {} has mean petrol CO2 <= {max_co2} g/s and mean speed >= {min_speed} m/s",
-                report.display()
-            );
+            eprintln!("no Pareto policy of {} has {}", report.display(), limits.describe());
             if none.closest.is_empty() {
                 eprintln!("(the report's Pareto front is empty)");
             } else {
