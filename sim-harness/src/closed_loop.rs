@@ -502,6 +502,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 self.result.trips.push(Trip {
                     vehicle: id.clone(),
                     petrol: t.planned.powertrain == scenario::Powertrain::Petrol,
+                    path: t.planned.path,
                     planned_depart_s: t.planned.depart_s(),
                     // SUMO stamps an arrival with the time at which the step began (tripinfo agrees).
                     arrival_s: step.time - DT_S,

@@ -95,6 +95,8 @@ pub struct Trip {
     pub vehicle: String,
     /// Petrol (true) or electric.
     pub petrol: bool,
+    /// The movement, as a map path id: 3·approach + turn (`scenario::movement` names it).
+    pub path: u8,
     /// Planned departure, s (SUMO may insert later; the wait counts as travel time).
     pub planned_depart_s: f64,
     /// Arrival, s.
@@ -283,6 +285,7 @@ mod tests {
         let trip = |petrol, t| Trip {
             vehicle: String::new(),
             petrol,
+            path: 0,
             planned_depart_s: 10.0,
             arrival_s: 10.0 + t,
             co2_mg: 0.0,

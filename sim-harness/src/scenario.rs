@@ -629,9 +629,16 @@ fn episode(e: &EpisodeDemand, seed: u64) -> Vec<PlannedVehicle> {
 
 /// The edges of a path id, e.g. `["S2C", "C2E"]` for path 0.
 pub fn path_edges(path: u8) -> [String; 2] {
-    let approach = usize::from(path / 3);
-    let exit = (approach + 1 + usize::from(path % 3)) % 4;
-    [format!("{}2{CENTRE}", ARMS[approach]), format!("{CENTRE}2{}", ARMS[exit])]
+    let (origin, destination, _) = movement(path);
+    [format!("{origin}2{CENTRE}"), format!("{CENTRE}2{destination}")]
+}
+
+/// A path id as a traffic engineer names the movement: the arm it comes from, the arm it leaves by (`S`, `E`,
+/// `N`, `W`) and the turn (`right`, `straight`, `left`).
+pub fn movement(path: u8) -> (char, char, &'static str) {
+    let approach = usize::from(path / 3) % 4;
+    let turn = usize::from(path % 3);
+    (ARMS[approach], ARMS[(approach + 1 + turn) % 4], ["right", "straight", "left"][turn])
 }
 
 /// Writes the route file and the configuration (and, for a junction control other than priority, the network)
@@ -1138,5 +1145,8 @@ mod tests {
         assert_eq!(path_edges(2), ["S2C", "C2W"]);
         assert_eq!(path_edges(3), ["E2C", "C2N"]);
         assert_eq!(path_edges(11), ["W2C", "C2N"]);
+        assert_eq!(movement(0), ('S', 'E', "right"));
+        assert_eq!(movement(4), ('E', 'W', "straight"));
+        assert_eq!(movement(11), ('W', 'N', "left"));
     }
 }

@@ -122,6 +122,22 @@ fn run_json_counts_the_fallback_and_says_which_adversary_ran() {
     assert_eq!((config["backend"].as_str(), config["coupling"].as_str()), (Some("native"), Some("traci")));
     assert!(config["harness"].as_str().unwrap().starts_with("sim-harness "), "{config}");
     assert_eq!(off["config"]["liveness"], false);
+    // trips.csv names each trip's movement: origin and destination arm and the turn between them.
+    let trips = std::fs::read_to_string(dir.join("brake").join("trips.csv")).unwrap();
+    let mut lines = trips.lines();
+    assert_eq!(
+        lines.next(),
+        Some("vehicle,petrol,origin,destination,turn,planned_depart_s,arrival_s,travel_time_s,co2_mg")
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len() as u64, on["trips"].as_u64().unwrap());
+    for row in &rows {
+        let (origin, destination, turn) = (row[2], row[3], row[4]);
+        let arms = "SENW";
+        let (o, d) = (arms.find(origin).unwrap(), arms.find(destination).unwrap());
+        let expected = ["right", "straight", "left"][(d + 4 - o - 1) % 4];
+        assert_eq!(turn, expected, "{row:?}");
+    }
     // An always-braking junction without the fallback leaves its queue waiting to enter, counted as such.
     assert!(off["served"]["waiting_to_enter"].as_u64().unwrap() > 0, "{off}");
     assert!(off["mean_waiting_delay_s"].as_f64().unwrap() > 0.0, "{off}");

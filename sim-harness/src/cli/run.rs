@@ -197,9 +197,11 @@ fn write_run(
     });
     let write = |name: &str, text: String| write_output(out, name, &text);
     write("run.json", serde_json::to_string_pretty(&summary).map_err(|e| e.to_string())?)?;
-    let trips = csv("vehicle,petrol,planned_depart_s,arrival_s,travel_time_s,co2_mg", &r.trips, |t| {
+    let header = "vehicle,petrol,origin,destination,turn,planned_depart_s,arrival_s,travel_time_s,co2_mg";
+    let trips = csv(header, &r.trips, |t| {
+        let (origin, destination, turn) = sim_harness::scenario::movement(t.path);
         format!(
-            "{},{},{:.1},{:.1},{:.2},{:.1}",
+            "{},{},{origin},{destination},{turn},{:.1},{:.1},{:.2},{:.1}",
             t.vehicle,
             t.petrol,
             t.planned_depart_s,
