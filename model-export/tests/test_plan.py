@@ -102,17 +102,14 @@ def test_the_worker_carries_a_plan_across_growth_and_a_lost_directory(
     assert resume(path, runs) == 0
     assert len(provenance(directory)) == 1
 
-    # The plan grows: the run resumes from its checkpoint and ends where an uninterrupted 300-step run does.
+    # The plan grows: the run resumes from its checkpoint (and, below, ends where the same plan run from zero
+    # without a break does).
     write_plan(path, ("short/seed3", 3, 300))
     assert resume(path, runs) == 0
     rows = provenance(directory)
     assert rows[-1]["resumed"] == "1" and rows[-1]["from_step"] == str(first_end)
-    straight = tmp_path / "straight"
-    write_plan(tmp_path / "straight.toml", ("seed3", 3, 300))
-    assert resume(tmp_path / "straight.toml", straight) == 0
-    for name, tensor in torch.load(straight / "seed3" / "actor.pt", weights_only=True).items():
-        assert torch.equal(tensor, torch.load(directory / "actor.pt", weights_only=True)[name]), name
-    assert (straight / "seed3" / "episodes.csv").read_text() == (directory / "episodes.csv").read_text()
+    resumed_actor = torch.load(directory / "actor.pt", weights_only=True)
+    resumed_episodes = (directory / "episodes.csv").read_text()
 
     # status says where it stands, as text and as JSON.
     capsys.readouterr()
@@ -134,7 +131,10 @@ def test_the_worker_carries_a_plan_across_growth_and_a_lost_directory(
     rows = provenance(directory)
     assert len(rows) == 1 and "directory is gone" in rows[0]["note"]
     assert "directory is gone" in (runs / plan.LOG_NAME).read_text()
-    assert (straight / "seed3" / "episodes.csv").read_text() == (directory / "episodes.csv").read_text()
+    # That restart ran the grown plan's 300 steps without a break: the interrupted and resumed run equals it.
+    assert (directory / "episodes.csv").read_text() == resumed_episodes
+    for name, tensor in torch.load(directory / "actor.pt", weights_only=True).items():
+        assert torch.equal(tensor, resumed_actor[name]), name
 
 
 def test_the_worker_reads_the_plan_again_before_each_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
