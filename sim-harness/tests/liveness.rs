@@ -138,6 +138,12 @@ fn run_json_counts_the_fallback_and_says_which_adversary_ran() {
         let expected = ["right", "straight", "left"][(d + 4 - o - 1) % 4];
         assert_eq!(turn, expected, "{row:?}");
     }
+    // movements.csv: one row per movement with trips, the same trips in all.
+    let movements = std::fs::read_to_string(dir.join("brake").join("movements.csv")).unwrap();
+    let per_movement: Vec<Vec<&str>> = movements.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert!(!per_movement.is_empty() && per_movement.len() <= 12, "{movements}");
+    let counted: usize = per_movement.iter().map(|row| row[3].parse::<usize>().unwrap()).sum();
+    assert_eq!(counted, rows.len(), "{movements}");
     // An always-braking junction without the fallback leaves its queue waiting to enter, counted as such.
     assert!(off["served"]["waiting_to_enter"].as_u64().unwrap() > 0, "{off}");
     assert!(off["mean_waiting_delay_s"].as_f64().unwrap() > 0.0, "{off}");

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use clap::ValueEnum;
 use rsu_runtime::adversarial::{Adversary, OmegaFlip};
 use sim_harness::closed_loop::{self, LoopConfig};
+use sim_harness::metrics::TripMetrics;
 use sim_harness::table::{csv, write_output};
 
 use super::args::{OnOff, ScenarioName, SimArgs, fmt_opt};
@@ -211,6 +212,26 @@ fn write_run(
         )
     });
     write("trips.csv", trips)?;
+    // Per movement, the figures every summary reports (metrics::TripMetrics), for the movements with trips.
+    let opt = |v: Option<f64>| v.map_or_else(String::new, |v| format!("{v:.2}"));
+    let movements = (0..sim_harness::scenario::MOVEMENTS).filter_map(|path| {
+        let trips = r.trips.iter().filter(|t| t.path == path);
+        let m = TripMetrics::of(trips.map(|t| (t.petrol, t.travel_time_s(), t.co2_mg / 1000.0)));
+        (m.trips > 0).then_some((path, m))
+    });
+    let header = "origin,destination,turn,trips,petrol_trips,mean_travel_time_s,co2_per_petrol_trip_g,fairness_gap_s";
+    let movements = csv(header, movements, |(path, m)| {
+        let (origin, destination, turn) = sim_harness::scenario::movement(path);
+        format!(
+            "{origin},{destination},{turn},{},{},{},{},{}",
+            m.trips,
+            m.petrol_trips,
+            opt(m.mean_travel_time_s),
+            opt(m.co2_per_petrol_trip_g),
+            opt(m.fairness_gap_s)
+        )
+    });
+    write("movements.csv", movements)?;
     // decision_us last: it is this machine's timing, every other column is the simulation's.
     let steps_header =
         "time_s,vehicles,advised,mean_speed_mps,petrol_co2_mg,collisions,r_eff,r_env,r_saf,r_omega,decision_us";
