@@ -383,7 +383,6 @@ struct Loop<'s, P: Policy<N_MAX, E_MAX>> {
     keys: KeySet,
     tracked: BTreeMap<String, Tracked>,
     next_id: u32,
-    departed: usize,
     /// Planned vehicles that entered the network.
     entered: HashSet<String>,
     frame: [u8; MAX_COBS_FRAME_LEN],
@@ -414,7 +413,6 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
             keys,
             tracked: BTreeMap::new(),
             next_id: 1,
-            departed: 0,
             entered: HashSet::new(),
             frame: [0u8; MAX_COBS_FRAME_LEN],
             by_number: HashMap::new(),
@@ -486,7 +484,6 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
                 };
                 self.tracked.insert(id.clone(), t);
                 self.next_id += 1;
-                self.departed += 1;
                 self.entered.insert(id.clone());
             }
             // Speed mode 32: every SUMO check off, the RSU (or the vehicle's own planner) is in charge.
@@ -692,7 +689,7 @@ impl<'s, P: Policy<N_MAX, E_MAX>> Loop<'s, P> {
     /// Closes SUMO (if still running) and hands back what the run measured.
     fn finish(mut self) -> Result<RunResult, String> {
         self.result.wall_s = self.started.elapsed().as_secs_f64();
-        self.result.departed = self.departed;
+        self.result.departed = self.entered.len();
         let entered = &self.entered;
         self.result.served = ServedDemand::at_end(
             self.time_s,
@@ -1080,7 +1077,7 @@ impl<'s> Env<'s> {
         // A crash ends the episode: were it to go on, the crashed vehicles' last reports would stay in the
         // graph for the RSU's staleness bound without a penalty, and a crash would cost only its own step.
         let terminated =
-            step.collisions > 0 || (step.vehicles == 0 && self.state.departed == self.state.prepared.plan.len());
+            step.collisions > 0 || (step.vehicles == 0 && self.state.entered.len() == self.state.prepared.plan.len());
         if truncated || terminated {
             self.end();
         }

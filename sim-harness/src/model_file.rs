@@ -104,8 +104,14 @@ pub fn check_file(file: &OnnxFile) -> Result<(), String> {
 
 /// Reads `path` and checks it against the contract ([`check_file`]); errors name the file.
 pub fn check_contract(path: &Path) -> Result<OnnxFile, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    check_contract_of(path, &bytes)
+}
+
+/// [`check_contract`] on `bytes` already read from `path` (errors name `path`).
+pub fn check_contract_of(path: &Path, bytes: &[u8]) -> Result<OnnxFile, String> {
     let named = |e: String| format!("{}: {e}", path.display());
-    let file = OnnxFile::read(path).map_err(|e| named(e.to_string()))?;
+    let file = OnnxFile::parse(bytes).map_err(|e| named(e.to_string()))?;
     check_file(&file).map_err(named)?;
     Ok(file)
 }

@@ -7,7 +7,7 @@ use sim_harness::eval::{self, EvalConfig};
 use sim_harness::metrics::ServedDemand;
 
 use super::args::{ScenarioName, SimArgs, fmt_opt};
-use super::policy::{load_policy, model_label, model_source};
+use super::policy::load_policy;
 
 // The subcommand's about text is the doc comment of its `Command` variant.
 #[derive(clap::Args)]
@@ -60,6 +60,7 @@ pub fn run(args: Args) -> Result<(), String> {
             elsewhere.join(", ")
         );
     }
+    let model = load_policy(&sim.model.model, sim.backend.backend, Some(sim.scenario))?;
     let config = EvalConfig {
         scenario: sim.eval_scenario(),
         omegas,
@@ -68,8 +69,8 @@ pub fn run(args: Args) -> Result<(), String> {
         demand_veh_h: sim.demand,
         seed: sim.seed.seed,
         backend: sim.backend.backend.label().to_string(),
-        model: model_label(&sim.model.model)?,
-        model_source: model_source(&sim.model.model)?,
+        model: model.label.clone(),
+        model_source: model.source.clone(),
         harness: Some(sim_harness::harness_version()),
         shield: sim.shield(),
         jobs,
@@ -78,8 +79,7 @@ pub fn run(args: Args) -> Result<(), String> {
         gui: sim.gui,
         coupling: sim.coupling(),
     };
-    let policy = load_policy(&sim.model.model, sim.backend.backend, Some(sim.scenario))?;
-    let report = eval::run_eval(&config, || policy.instance())?;
+    let report = eval::run_eval(&config, || model.policy.instance())?;
     for plot in eval::write_plots(&out, &report, &baselines)? {
         eprintln!("wrote {}", plot.display());
     }
@@ -128,12 +128,15 @@ fn print_eval_summary(report: &eval::Report, out: &std::path::Path) {
 }
 
 /// "207/212 served" and, where vehicles are still queued to enter, how many and how long they have waited.
-pub(crate) fn served_text(served: &ServedDemand) -> String {
-    let mut text = format!("{}/{} served", served.arrived, served.offered);
-    if let Some(wait) = served.mean_waiting_delay_s() {
-        text += &format!(", {} queued to enter (mean wait {wait:.0} s)", served.waiting_to_enter);
-    }
-    text
+fn served_text(served: &ServedDemand) -> String {
+    format!("{}/{} served{}", served.arrived, served.offered, queued_text(served))
+}
+
+/// ", N queued to enter (mean wait W s)" where vehicles are still queued to enter, else empty.
+pub(crate) fn queued_text(served: &ServedDemand) -> String {
+    served.mean_waiting_delay_s().map_or_else(String::new, |wait| {
+        format!(", {} queued to enter (mean wait {wait:.0} s)", served.waiting_to_enter)
+    })
 }
 
 /// Warns on stderr of every ω that left vehicles queued to enter for longer than [`QUEUED_WARNING_S`] on

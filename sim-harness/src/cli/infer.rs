@@ -53,7 +53,7 @@ pub fn run(args: Args) -> Result<(), String> {
     let graph = scenes::scene_graph(&map, &scene_value).map_err(|e| format!("{}: {e}", scene.display()))?;
     let mut proposed = [0.0f32; N_MAX];
     let loaded = load_policy(&model, backend, None)?;
-    let mut policy = loaded.instance()?;
+    let mut policy = loaded.policy.instance()?;
     policy.infer(&graph, &mut proposed)?;
     let bounds = Policy::<N_MAX, E_MAX>::bounds(&policy);
     let mut shield = Box::new(Shield::<N_MAX>::new(ShieldConfig::new(map.speed_limit_mps(), bounds.0, bounds.1)));

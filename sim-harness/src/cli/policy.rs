@@ -23,40 +23,44 @@ pub enum LoadedPolicy {
     },
 }
 
-/// The model's path and the start of its SHA-256: a retrained model at the same path is another model, and
-/// `eval` must not reuse the jobs of the old one.
-pub fn model_label(model: &Path) -> Result<String, String> {
-    use sha2::Digest;
-    let bytes = std::fs::read(model).map_err(|e| format!("{}: {e}", model.display()))?;
-    let digest = sha2::Sha256::digest(&bytes);
-    let hex: String = digest.iter().take(8).map(|b| format!("{b:02x}")).collect();
-    Ok(format!("{} (sha256 {hex}…)", model.display()))
-}
-
-/// The model's `rsu.source` metadata (what it is: `seeded-init`, `train:<scenario>:seed<S>:step<N>`, …), for
-/// the outputs to record; `None` without the key.
-pub fn model_source(model: &Path) -> Result<Option<String>, String> {
-    let file = rsu_runtime::onnx::OnnxFile::read(model).map_err(|e| format!("{}: {e}", model.display()))?;
-    Ok(file.metadata.get("rsu.source").cloned())
+/// A model file read once: the policy made from it, and what the outputs record of the file.
+pub struct Model {
+    /// The model's path and the start of its SHA-256: a retrained model at the same path is another model,
+    /// and `eval` must not reuse the jobs of the old one.
+    pub label: String,
+    /// Its `rsu.source` metadata (what it is: `seeded-init`, `train:<scenario>:seed<S>:step<N>`, …); `None`
+    /// without the key.
+    pub source: Option<String>,
+    /// The policy, for the backend asked for.
+    pub policy: LoadedPolicy,
 }
 
 /// Reads `model` for `backend`, so that a bad file fails before any SUMO starts, with the file's name; says on
 /// stderr when the model is untrained or was trained on another scenario than `scenario` (when one runs).
-pub fn load_policy(model: &Path, backend: Backend, scenario: Option<ScenarioName>) -> Result<LoadedPolicy, String> {
+pub fn load_policy(model: &Path, backend: Backend, scenario: Option<ScenarioName>) -> Result<Model, String> {
+    use sha2::Digest;
     let named = |e: OnnxError| format!("{}: {e}", model.display());
+    let bytes = std::fs::read(model).map_err(|e| format!("{}: {e}", model.display()))?;
+    let digest = sha2::Sha256::digest(&bytes);
+    let hex: String = digest.iter().take(8).map(|b| format!("{b:02x}")).collect();
     // The contract (parameter and declared input shapes) is checked alike for both backends.
-    let file = sim_harness::model_file::check_contract(model)?;
+    let file = sim_harness::model_file::check_contract_of(model, &bytes)?;
     if let Some(scenario) = scenario {
         for warning in sim_harness::model_file::provenance_warnings(&file.metadata, scenario.name()) {
             eprintln!("sim-harness: warning: {}: {warning}", model.display());
         }
     }
-    Ok(match backend {
+    let policy = match backend {
         Backend::Native => LoadedPolicy::Native(file.weights().map_err(named)?),
         Backend::Tract => LoadedPolicy::Tract {
             path: model.to_path_buf(),
             first: Mutex::new(Some(Box::new(TractPolicy::from_path(model).map_err(named)?))),
         },
+    };
+    Ok(Model {
+        label: format!("{} (sha256 {hex}…)", model.display()),
+        source: file.metadata.get("rsu.source").cloned(),
+        policy,
     })
 }
 

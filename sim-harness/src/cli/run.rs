@@ -9,7 +9,7 @@ use sim_harness::metrics::TripMetrics;
 use sim_harness::table::{csv, write_output};
 
 use super::args::{OnOff, ScenarioName, SimArgs, fmt_opt};
-use super::policy::{AnyPolicy, load_policy, model_label, model_source};
+use super::policy::{AnyPolicy, load_policy};
 
 // The subcommand's about text is the doc comment of its `Command` variant.
 #[derive(clap::Args)]
@@ -87,8 +87,8 @@ pub fn run(args: Args) -> Result<(), String> {
         coupling: sim.coupling(),
         liveness: liveness == OnOff::On,
     };
-    let policy = load_policy(&sim.model.model, sim.backend.backend, Some(sim.scenario))?;
-    let instance = policy.instance()?;
+    let model = load_policy(&sim.model.model, sim.backend.backend, Some(sim.scenario))?;
+    let instance = model.policy.instance()?;
     let instance = match adversary {
         Some(adversary) => adversary.policy(instance, sim.seed.seed),
         None => instance,
@@ -98,8 +98,8 @@ pub fn run(args: Args) -> Result<(), String> {
     let demand = (sim.scenario == ScenarioName::Paper).then_some(sim.demand);
     // What the run was, so that its command can be rebuilt from run.json alone.
     let settings = serde_json::json!({
-        "model": model_label(&sim.model.model)?,
-        "model_source": model_source(&sim.model.model)?,
+        "model": &model.label,
+        "model_source": &model.source,
         "adversary": adversary.map(AdversaryArg::name),
         "scenario": sim.scenario.name(),
         "demand_veh_h": demand,
@@ -130,10 +130,7 @@ pub fn run(args: Args) -> Result<(), String> {
         result.planned,
         result.departed,
         result.trips.len(),
-        result.served.mean_waiting_delay_s().map_or_else(String::new, |wait| format!(
-            ", {} queued to enter (mean wait {wait:.0} s)",
-            result.served.waiting_to_enter
-        )),
+        super::eval::queued_text(&result.served),
         fmt_opt(result.mean_travel_time_s(), "s"),
         fmt_opt(result.co2_per_petrol_trip_g(), "g"),
         fmt_opt(result.fairness_gap_s(), "s"),
