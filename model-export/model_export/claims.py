@@ -106,12 +106,10 @@ def summarise_demand(args: argparse.Namespace, demand: float) -> dict[str, Any]:
         off.append(read_json(where / "shield-off" / "report.json"))
         base.append({row["name"]: row for row in read_json(where / "baselines" / "baselines.json")})
 
-    def ends(report: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-        records = sorted(report["records"], key=lambda r: r["omega"])
-        return records[0], records[-1]
-
-    emission = [ends(r)[0] for r in on]
-    performance = [ends(r)[1] for r in on]
+    # Each seed's records by ω: its first is the emission end, its last the performance end.
+    by_omega = [sorted(r["records"], key=lambda r: r["omega"]) for r in on]
+    emission = [records[0] for records in by_omega]
+    performance = [records[-1] for records in by_omega]
     names = [name for name in base[0] if all(name in b for b in base) and not name.endswith("_no_shield")]
     comparisons = []
     for name in names:
@@ -137,18 +135,17 @@ def summarise_demand(args: argparse.Namespace, demand: float) -> dict[str, Any]:
     cleanest = min(comparisons, key=lambda c: math.inf if c["co2_per_petrol_trip_g"] is None
                    else c["co2_per_petrol_trip_g"]["mean"])["baseline"] if comparisons else None
     per_omega = []
-    for i, record in enumerate(sorted(on[0]["records"], key=lambda r: r["omega"])):
-        at = [sorted(r["records"], key=lambda r: r["omega"])[i] for r in on]
-        row: dict[str, Any] = {"omega": record["omega"],
+    against = [b[cleanest] for b in base] if cleanest is not None else []
+    for at in zip(*by_omega, strict=True):  # one ω: its record at every seed
+        row: dict[str, Any] = {"omega": at[0]["omega"],
                                "mean_travel_time_s": interval([a["mean_travel_time_s"] for a in at]),
                                "co2_per_petrol_trip_g": interval([a["co2_per_petrol_trip_g"] for a in at])}
         if cleanest is not None:
-            rows = [b[cleanest] for b in base]
             row["against"] = cleanest
             row["travel_time_difference_s"] = interval([difference(a["mean_travel_time_s"], r["mean_travel_time_s"])
-                                                        for a, r in zip(at, rows, strict=True)])
+                                                        for a, r in zip(at, against, strict=True)])
             row["co2_difference_g"] = interval([difference(a["co2_per_petrol_trip_g"], r["co2_per_petrol_trip_g"])
-                                                for a, r in zip(at, rows, strict=True)])
+                                                for a, r in zip(at, against, strict=True)])
         per_omega.append(row)
 
     def span(key: str) -> list[float | None]:
