@@ -25,16 +25,9 @@ for tool in aarch64-linux-gnu-gcc qemu-aarch64 readelf; do
   command -v "$tool" >/dev/null || { echo "cross.sh: $tool is missing (run scripts/setup.sh)" >&2; exit 1; }
 done
 
-timings=()
+# shellcheck source=scripts/timed.sh
+source scripts/timed.sh
 header() { printf '\n======== %s\n' "$*"; }
-# timed NAME CMD...: runs CMD, records its wall time under NAME.
-timed() {
-  local name=$1 t0=$SECONDS
-  shift
-  echo "+ $*"
-  "$@"
-  timings+=("$(printf '%6ss  %s' $((SECONDS - t0)) "$name")")
-}
 
 # sizes ELF: the allocated sections (`size -A` style, decimal bytes) and their totals. From
 # readelf's section headers, so it needs no ARM binutils: PROGBITS read-only -> text (flash),

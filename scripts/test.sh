@@ -15,13 +15,11 @@ echo "== disk: $(df -h --output=avail . | tail -1 | tr -d ' ') free in $(df --ou
 if [ "${CI:-}" = true ]; then export CARGO_INCREMENTAL=0 CARGO_PROFILE_DEV_DEBUG=line-tables-only; fi
 # stage NAME CMD...: runs CMD under a "== NAME" header and records its wall time; the table of every stage's
 # time is printed at the end, on failure too, so a slow or failing stage names itself.
-timings=()
+# shellcheck source=scripts/timed.sh
+source scripts/timed.sh
 stage() {
-  local name=$1 t0=$SECONDS
-  shift
-  echo "== $name"
-  "$@"
-  timings+=("$(printf '%6ss  %s' $((SECONDS - t0)) "$name")")
+  echo "== $1"
+  timed "$@"
 }
 report() {
   local rc=$?
